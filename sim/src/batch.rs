@@ -28,7 +28,9 @@ use std::f64::consts::PI;
 use crate::config::{EnvConfig, References};
 use crate::dynamics::{accelerations, Torques};
 use crate::fastmath::sin_cos;
-use crate::params::{PhysParams, CONTROL_PERIOD, K_PHI, K_THETA, MAX_DISK_SPEED, MAX_GIMBAL_SPEED, MAX_VOLTAGE};
+use crate::params::{
+    PhysParams, CONTROL_PERIOD, K_PHI, K_THETA, MAX_DISK_SPEED, MAX_GIMBAL_SPEED, MAX_VOLTAGE,
+};
 use crate::SimError;
 
 /// Instances per block of the struct-of-arrays layout.
@@ -285,15 +287,23 @@ impl Block {
 
     /// Integrates one control step; `record(sample, block)` sees the state after each quarter.
     #[inline(always)]
-    fn integrate(&mut self, ctx: &StepCtx, tq_theta: &Lanes, tq_phi: &Lanes, mut record: impl FnMut(usize, &Block)) {
+    fn integrate(
+        &mut self,
+        ctx: &StepCtx,
+        tq_theta: &Lanes,
+        tq_phi: &Lanes,
+        mut record: impl FnMut(usize, &Block),
+    ) {
         let h = ctx.h;
         let mut t = [0.0; LANES];
         for l in 0..LANES {
             t[l] = self.step[l] as f64 * CONTROL_PERIOD;
         }
         let per_sample = ctx.substeps / SAMPLES_PER_STEP;
-        let (mut k1t, mut k1p, mut k2t, mut k2p) = ([0.0; LANES], [0.0; LANES], [0.0; LANES], [0.0; LANES]);
-        let (mut k3t, mut k3p, mut k4t, mut k4p) = ([0.0; LANES], [0.0; LANES], [0.0; LANES], [0.0; LANES]);
+        let (mut k1t, mut k1p, mut k2t, mut k2p) =
+            ([0.0; LANES], [0.0; LANES], [0.0; LANES], [0.0; LANES]);
+        let (mut k3t, mut k3p, mut k4t, mut k4p) =
+            ([0.0; LANES], [0.0; LANES], [0.0; LANES], [0.0; LANES]);
         let (mut td2, mut ph2, mut pd2) = ([0.0; LANES], [0.0; LANES], [0.0; LANES]);
         let (mut td3, mut ph3, mut pd3) = ([0.0; LANES], [0.0; LANES], [0.0; LANES]);
         let (mut td4, mut ph4, mut pd4) = ([0.0; LANES], [0.0; LANES], [0.0; LANES]);
@@ -304,25 +314,41 @@ impl Block {
                 t_mid[l] = t[l] + 0.5 * h;
                 t_end[l] = t[l] + h;
             }
-            self.accel(ctx, &self.theta_dot, &self.phi, &self.phi_dot, &t, tq_theta, tq_phi, &mut k1t, &mut k1p);
+            self.accel(
+                ctx,
+                &self.theta_dot,
+                &self.phi,
+                &self.phi_dot,
+                &t,
+                tq_theta,
+                tq_phi,
+                &mut k1t,
+                &mut k1p,
+            );
             for l in 0..LANES {
                 td2[l] = self.theta_dot[l] + k1t[l] * (0.5 * h);
                 ph2[l] = self.phi[l] + self.phi_dot[l] * (0.5 * h);
                 pd2[l] = self.phi_dot[l] + k1p[l] * (0.5 * h);
             }
-            self.accel(ctx, &td2, &ph2, &pd2, &t_mid, tq_theta, tq_phi, &mut k2t, &mut k2p);
+            self.accel(
+                ctx, &td2, &ph2, &pd2, &t_mid, tq_theta, tq_phi, &mut k2t, &mut k2p,
+            );
             for l in 0..LANES {
                 td3[l] = self.theta_dot[l] + k2t[l] * (0.5 * h);
                 ph3[l] = self.phi[l] + pd2[l] * (0.5 * h);
                 pd3[l] = self.phi_dot[l] + k2p[l] * (0.5 * h);
             }
-            self.accel(ctx, &td3, &ph3, &pd3, &t_mid, tq_theta, tq_phi, &mut k3t, &mut k3p);
+            self.accel(
+                ctx, &td3, &ph3, &pd3, &t_mid, tq_theta, tq_phi, &mut k3t, &mut k3p,
+            );
             for l in 0..LANES {
                 td4[l] = self.theta_dot[l] + k3t[l] * h;
                 ph4[l] = self.phi[l] + pd3[l] * h;
                 pd4[l] = self.phi_dot[l] + k3p[l] * h;
             }
-            self.accel(ctx, &td4, &ph4, &pd4, &t_end, tq_theta, tq_phi, &mut k4t, &mut k4p);
+            self.accel(
+                ctx, &td4, &ph4, &pd4, &t_end, tq_theta, tq_phi, &mut k4t, &mut k4p,
+            );
             for l in 0..LANES {
                 let w = h / 6.0;
                 self.theta[l] += (self.theta_dot[l] + td2[l] * 2.0 + td3[l] * 2.0 + td4[l]) * w;
@@ -374,7 +400,12 @@ impl Block {
                         s.theta_ref = tr;
                         s.phi_ref = pr;
                         let (amp, w) = ctx_cfg.disk_wave();
-                        s.omega = b.omega0[l] + if amp == 0.0 { 0.0 } else { amp * (w * s.t).sin() };
+                        s.omega = b.omega0[l]
+                            + if amp == 0.0 {
+                                0.0
+                            } else {
+                                amp * (w * s.t).sin()
+                            };
                         buf[l * SAMPLES_PER_STEP + sample] = s;
                     }
                 })
@@ -471,7 +502,13 @@ pub struct BatchEnv {
 
 /// One block with its slices of the actions and output buffers.
 type BlockJob<'a> = (
-    (((((&'a mut Block, &'a [f32]), &'a mut [f32]), &'a mut [f32]), &'a mut [u8]), &'a mut [u8]),
+    (
+        (
+            (((&'a mut Block, &'a [f32]), &'a mut [f32]), &'a mut [f32]),
+            &'a mut [u8],
+        ),
+        &'a mut [u8],
+    ),
     &'a mut [u8],
 );
 
@@ -481,13 +518,23 @@ const BLOCKS_PER_TASK: usize = 32;
 impl BatchEnv {
     /// `threads`: 1 steps on the calling thread, k > 1 on a dedicated pool of k threads, 0 on
     /// rayon's global pool.
-    pub fn new(config: EnvConfig, len: usize, seed: u64, threads: usize) -> Result<BatchEnv, SimError> {
+    pub fn new(
+        config: EnvConfig,
+        len: usize,
+        seed: u64,
+        threads: usize,
+    ) -> Result<BatchEnv, SimError> {
         config.validate()?;
         if len == 0 || len > MAX_BATCH {
-            return Err(SimError::InvalidBatchSize { requested: len, max: MAX_BATCH });
+            return Err(SimError::InvalidBatchSize {
+                requested: len,
+                max: MAX_BATCH,
+            });
         }
         if threads > 1024 {
-            return Err(SimError::InvalidConfig(format!("threads must be ≤ 1024, got {threads}")));
+            return Err(SimError::InvalidConfig(format!(
+                "threads must be ≤ 1024, got {threads}"
+            )));
         }
         let nominal = config.nominal_params();
         let blocks = (0..len.div_ceil(LANES))
@@ -498,7 +545,9 @@ impl BatchEnv {
                 rayon::ThreadPoolBuilder::new()
                     .num_threads(threads)
                     .build()
-                    .map_err(|e| SimError::InvalidConfig(format!("cannot start {threads} threads: {e}")))?,
+                    .map_err(|e| {
+                        SimError::InvalidConfig(format!("cannot start {threads} threads: {e}"))
+                    })?,
             )
         } else {
             None
@@ -540,7 +589,11 @@ impl BatchEnv {
     pub fn reset(&mut self) -> &StepBuffers {
         let cfg = &self.config;
         let out = &mut self.out;
-        for (b, obs) in self.blocks.iter_mut().zip(out.observations.chunks_mut(LANES * OBS_DIM)) {
+        for (b, obs) in self
+            .blocks
+            .iter_mut()
+            .zip(out.observations.chunks_mut(LANES * OBS_DIM))
+        {
             b.reset_all(cfg, obs);
         }
         out.rewards.fill(0.0);
@@ -578,7 +631,10 @@ impl BatchEnv {
     /// Like [`step`](Self::step), and also records each instance's state at the 4 sample instants
     /// of the step (12.5 ms apart, the last one after velocity clipping): N × 4 states, instance-major.
     /// Needs a substep count divisible by 4.
-    pub fn step_recorded(&mut self, actions: &[f32]) -> Result<(&StepBuffers, &[TrueState]), SimError> {
+    pub fn step_recorded(
+        &mut self,
+        actions: &[f32],
+    ) -> Result<(&StepBuffers, &[TrueState]), SimError> {
         if self.config.substeps as usize % SAMPLES_PER_STEP != 0 {
             return Err(SimError::InvalidConfig(format!(
                 "recording needs substeps divisible by {SAMPLES_PER_STEP}, got {}",
@@ -586,7 +642,8 @@ impl BatchEnv {
             )));
         }
         self.check_actions(actions)?;
-        self.samples.resize(self.len * SAMPLES_PER_STEP, TrueState::default());
+        self.samples
+            .resize(self.len * SAMPLES_PER_STEP, TrueState::default());
         self.run_step(actions, true);
         Ok((&self.out, &self.samples))
     }

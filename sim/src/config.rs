@@ -7,7 +7,9 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
 
-use crate::params::{Friction, FrictionPreset, Inertias, PhysParams, EPISODE_STEPS, MAX_GIMBAL_SPEED, RPM};
+use crate::params::{
+    Friction, FrictionPreset, Inertias, PhysParams, EPISODE_STEPS, MAX_GIMBAL_SPEED, RPM,
+};
 use crate::reward::RewardConfig;
 use crate::SimError;
 
@@ -115,7 +117,13 @@ impl Default for ResetRanges {
 
 impl ResetRanges {
     /// Pins every quantity: the named scenarios start this way.
-    pub fn pinned(theta: f64, phi: f64, theta_ref: f64, phi_ref: f64, omega_rpm: f64) -> ResetRanges {
+    pub fn pinned(
+        theta: f64,
+        phi: f64,
+        theta_ref: f64,
+        phi_ref: f64,
+        omega_rpm: f64,
+    ) -> ResetRanges {
         ResetRanges {
             theta: Range::fixed(theta),
             theta_dot: Range::fixed(0.0),
@@ -137,9 +145,15 @@ impl ResetRanges {
         self.phi_ref.validate("phi_ref")?;
         self.omega_rpm.validate("omega_rpm")?;
         let limit = 1e6;
-        for (name, r) in [("theta", self.theta), ("phi", self.phi), ("omega_rpm", self.omega_rpm)] {
+        for (name, r) in [
+            ("theta", self.theta),
+            ("phi", self.phi),
+            ("omega_rpm", self.omega_rpm),
+        ] {
             if r.lo.abs() > limit || r.hi.abs() > limit {
-                return Err(SimError::InvalidConfig(format!("reset range {name} exceeds ±{limit}")));
+                return Err(SimError::InvalidConfig(format!(
+                    "reset range {name} exceeds ±{limit}"
+                )));
             }
         }
         Ok(())
@@ -150,11 +164,21 @@ impl ResetRanges {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "type", rename_all = "kebab-case")]
 pub enum Signal {
-    Constant { value: f64 },
+    Constant {
+        value: f64,
+    },
     /// `before` until `at_s`, then `after`.
-    Step { before: f64, after: f64, at_s: f64 },
+    Step {
+        before: f64,
+        after: f64,
+        at_s: f64,
+    },
     /// offset + amplitude·sin(2π·frequency·t).
-    Sine { offset: f64, amplitude: f64, frequency_hz: f64 },
+    Sine {
+        offset: f64,
+        amplitude: f64,
+        frequency_hz: f64,
+    },
 }
 
 impl Signal {
@@ -162,7 +186,11 @@ impl Signal {
     pub fn at(&self, t: f64) -> f64 {
         match *self {
             Signal::Constant { value } => value,
-            Signal::Step { before, after, at_s } => {
+            Signal::Step {
+                before,
+                after,
+                at_s,
+            } => {
                 if t < at_s {
                     before
                 } else {
@@ -180,7 +208,11 @@ impl Signal {
     fn validate(&self) -> Result<(), SimError> {
         let ok = match *self {
             Signal::Constant { value } => value.is_finite(),
-            Signal::Step { before, after, at_s } => before.is_finite() && after.is_finite() && at_s.is_finite(),
+            Signal::Step {
+                before,
+                after,
+                at_s,
+            } => before.is_finite() && after.is_finite() && at_s.is_finite(),
             Signal::Sine {
                 offset,
                 amplitude,
@@ -190,7 +222,9 @@ impl Signal {
         if ok {
             Ok(())
         } else {
-            Err(SimError::InvalidConfig(format!("reference signal {self:?} is not finite")))
+            Err(SimError::InvalidConfig(format!(
+                "reference signal {self:?} is not finite"
+            )))
         }
     }
 }
@@ -276,7 +310,10 @@ impl EnvConfig {
                 self.episode_steps
             )));
         }
-        if !(self.inertia_scale.is_finite() && self.inertia_scale > 0.0 && self.inertia_scale <= 1e3) {
+        if !(self.inertia_scale.is_finite()
+            && self.inertia_scale > 0.0
+            && self.inertia_scale <= 1e3)
+        {
             return Err(SimError::InvalidConfig(format!(
                 "inertia_scale must be in (0, 1000], got {}",
                 self.inertia_scale
@@ -289,8 +326,13 @@ impl EnvConfig {
             phi.validate()?;
         }
         if let Some(d) = &self.disk_variation {
-            if !(d.amplitude_rpm.is_finite() && d.frequency_hz.is_finite() && d.amplitude_rpm.abs() <= 1e5) {
-                return Err(SimError::InvalidConfig(format!("disk variation {d:?} is not finite")));
+            if !(d.amplitude_rpm.is_finite()
+                && d.frequency_hz.is_finite()
+                && d.amplitude_rpm.abs() <= 1e5)
+            {
+                return Err(SimError::InvalidConfig(format!(
+                    "disk variation {d:?} is not finite"
+                )));
             }
         }
         if self.nominal_params().min_m_theta() <= 0.0 {
@@ -308,7 +350,11 @@ impl EnvConfig {
 
     /// The parameters of an instance when nothing is randomized.
     pub fn nominal_params(&self) -> PhysParams {
-        PhysParams::new(&self.nominal_inertias(), self.friction.friction(), self.legacy_inertia_sign)
+        PhysParams::new(
+            &self.nominal_inertias(),
+            self.friction.friction(),
+            self.legacy_inertia_sign,
+        )
     }
 
     /// Parameters for one episode: nominal, or a draw of the randomization preset. Draws are
@@ -368,10 +414,19 @@ mod tests {
 
     #[test]
     fn presets_parse_and_reject_unknown_names() {
-        assert_eq!("report".parse::<Randomization>().unwrap(), Randomization::Report);
-        assert_eq!("original-code".parse::<Randomization>().unwrap(), Randomization::OriginalCode);
+        assert_eq!(
+            "report".parse::<Randomization>().unwrap(),
+            Randomization::Report
+        );
+        assert_eq!(
+            "original-code".parse::<Randomization>().unwrap(),
+            Randomization::OriginalCode
+        );
         let err = "reprot".parse::<Randomization>().unwrap_err().to_string();
-        assert!(err.contains("reprot") && err.contains("original-code"), "{err}");
+        assert!(
+            err.contains("reprot") && err.contains("original-code"),
+            "{err}"
+        );
     }
 
     #[test]
@@ -396,7 +451,11 @@ mod tests {
         // J3 = J_bx2 + J_dx1, each ×(1 + 0.3 z): relative std = 0.3·sqrt(0.0008² + 0.0028²)/0.0036.
         let want_std = 0.3 * (0.0008f64.powi(2) + 0.0028f64.powi(2)).sqrt() / 0.0036;
         assert!((mean - 1.0).abs() < 0.01, "{mean}");
-        assert!((var.sqrt() / want_std - 1.0).abs() < 0.05, "{} vs {want_std}", var.sqrt());
+        assert!(
+            (var.sqrt() / want_std - 1.0).abs() < 0.05,
+            "{} vs {want_std}",
+            var.sqrt()
+        );
         assert!((fric / n as f64 - 0.025).abs() < 0.001);
     }
 

@@ -62,7 +62,8 @@ impl DiskSpeed {
         if self.amplitude == 0.0 {
             self.omega0
         } else {
-            self.omega0 + self.amplitude * (2.0 * std::f64::consts::PI * self.frequency_hz * t).sin()
+            self.omega0
+                + self.amplitude * (2.0 * std::f64::consts::PI * self.frequency_hz * t).sin()
         }
     }
 }
@@ -97,7 +98,9 @@ pub fn accelerations(
         + p.j1 * (2.0 * sin_phi * cos_phi) * theta_dot * phi_dot
         - gyro * phi_dot)
         / m;
-    let phi_ddot = (torques.phi - f.f_vb * phi_dot - f.f_cb * sgn(phi_dot)
+    let phi_ddot = (torques.phi
+        - f.f_vb * phi_dot
+        - f.f_cb * sgn(phi_dot)
         - p.j1 * sin_phi * cos_phi * theta_dot * theta_dot
         + gyro * theta_dot)
         / p.j3;
@@ -301,7 +304,9 @@ mod tests {
         let p = PhysParams::new(&Inertias::NOMINAL, Friction::TABLE3, false);
         let omega = 200.0 * crate::params::RPM;
         let lagrangian = |thd: f64, phi: f64, phd: f64| {
-            0.5 * p.m_theta(phi) * thd * thd + 0.5 * p.j3 * phd * phd + p.j_dx3 * omega * phi.sin() * thd
+            0.5 * p.m_theta(phi) * thd * thd
+                + 0.5 * p.j3 * phd * phd
+                + p.j_dx3 * omega * phi.sin() * thd
         };
         let x = State {
             theta: 0.3,
@@ -326,11 +331,23 @@ mod tests {
             - lagrangian(x.theta_dot, x.phi - d, x.phi_dot))
             / (2.0 * d);
         let e = 1e-4;
-        let m11 = (dl_dthd(x.theta_dot + e, x.phi, x.phi_dot) - dl_dthd(x.theta_dot - e, x.phi, x.phi_dot)) / (2.0 * e);
-        let m22 = (dl_dphd(x.theta_dot, x.phi, x.phi_dot + e) - dl_dphd(x.theta_dot, x.phi, x.phi_dot - e)) / (2.0 * e);
-        let m12 = (dl_dthd(x.theta_dot, x.phi, x.phi_dot + e) - dl_dthd(x.theta_dot, x.phi, x.phi_dot - e)) / (2.0 * e);
-        let c1 = (dl_dthd(x.theta_dot, x.phi + e, x.phi_dot) - dl_dthd(x.theta_dot, x.phi - e, x.phi_dot)) / (2.0 * e) * x.phi_dot;
-        let c2 = (dl_dphd(x.theta_dot, x.phi + e, x.phi_dot) - dl_dphd(x.theta_dot, x.phi - e, x.phi_dot)) / (2.0 * e) * x.phi_dot;
+        let m11 = (dl_dthd(x.theta_dot + e, x.phi, x.phi_dot)
+            - dl_dthd(x.theta_dot - e, x.phi, x.phi_dot))
+            / (2.0 * e);
+        let m22 = (dl_dphd(x.theta_dot, x.phi, x.phi_dot + e)
+            - dl_dphd(x.theta_dot, x.phi, x.phi_dot - e))
+            / (2.0 * e);
+        let m12 = (dl_dthd(x.theta_dot, x.phi, x.phi_dot + e)
+            - dl_dthd(x.theta_dot, x.phi, x.phi_dot - e))
+            / (2.0 * e);
+        let c1 = (dl_dthd(x.theta_dot, x.phi + e, x.phi_dot)
+            - dl_dthd(x.theta_dot, x.phi - e, x.phi_dot))
+            / (2.0 * e)
+            * x.phi_dot;
+        let c2 = (dl_dphd(x.theta_dot, x.phi + e, x.phi_dot)
+            - dl_dphd(x.theta_dot, x.phi - e, x.phi_dot))
+            / (2.0 * e)
+            * x.phi_dot;
         let q1 = tq.theta - p.friction.f_vr * x.theta_dot;
         let q2 = tq.phi - p.friction.f_vb * x.phi_dot + dl_dphi;
         // [m11 m12; m12 m22] q̈ = [q1 − c1; q2 − c2]
@@ -339,8 +356,18 @@ mod tests {
         let thdd = (r1 * m22 - m12 * r2) / det;
         let phdd = (m11 * r2 - m12 * r1) / det;
         let f = derivative(&p, &x, tq, omega);
-        assert!((f.theta_dot - thdd).abs() < 1e-5 * thdd.abs().max(1.0), "{} vs {}", f.theta_dot, thdd);
-        assert!((f.phi_dot - phdd).abs() < 1e-5 * phdd.abs().max(1.0), "{} vs {}", f.phi_dot, phdd);
+        assert!(
+            (f.theta_dot - thdd).abs() < 1e-5 * thdd.abs().max(1.0),
+            "{} vs {}",
+            f.theta_dot,
+            thdd
+        );
+        assert!(
+            (f.phi_dot - phdd).abs() < 1e-5 * phdd.abs().max(1.0),
+            "{} vs {}",
+            f.phi_dot,
+            phdd
+        );
     }
 
     #[test]

@@ -80,7 +80,8 @@ impl Trajectory {
 
     /// CSV with a header line and the same columns as the JSON form.
     pub fn to_csv(&self) -> String {
-        let mut out = String::from("t,theta,theta_dot,phi,phi_dot,theta_ref,phi_ref,omega,u_theta,u_phi\n");
+        let mut out =
+            String::from("t,theta,theta_dot,phi,phi_dot,theta_ref,phi_ref,omega,u_theta,u_phi\n");
         for i in 0..self.len() {
             out.push_str(&format!(
                 "{},{},{},{},{},{},{},{},{},{}\n",
@@ -117,7 +118,9 @@ pub fn run_trials(
     let mut env = BatchEnv::new(config.clone(), trials, seed, threads)?;
     let steps = config.episode_steps as usize;
     let samples = steps * SAMPLES_PER_STEP + 1;
-    let mut trajectories: Vec<Trajectory> = (0..trials).map(|_| Trajectory::with_capacity(samples)).collect();
+    let mut trajectories: Vec<Trajectory> = (0..trials)
+        .map(|_| Trajectory::with_capacity(samples))
+        .collect();
     let mut observations = env.reset().observations.clone();
     let mut states = Vec::with_capacity(trials);
     env.true_states(&mut states);
@@ -172,10 +175,16 @@ pub struct TrialAxis {
 pub fn trial_axis(angle: &[f64], reference: &[f64], u: &[f64], t: &[f64], bound: f64) -> TrialAxis {
     let n = angle.len();
     assert!(n >= 2 && reference.len() == n && u.len() == n && t.len() == n);
-    let err: Vec<f64> = angle.iter().zip(reference).map(|(a, r)| wrap_angle(a - r).abs()).collect();
+    let err: Vec<f64> = angle
+        .iter()
+        .zip(reference)
+        .map(|(a, r)| wrap_angle(a - r).abs())
+        .collect();
     let mae = err.iter().sum::<f64>() / n as f64;
     let tail = (3 * n) / 4;
-    let converged = angle[tail..].windows(2).all(|w| (w[1] - w[0]).abs() <= 0.025);
+    let converged = angle[tail..]
+        .windows(2)
+        .all(|w| (w[1] - w[0]).abs() <= 0.025);
     let final_error = err[n - 1];
     let in_bounds = converged && final_error <= bound;
     let total = angle[n - 1] - angle[0];
@@ -187,13 +196,26 @@ pub fn trial_axis(angle: &[f64], reference: &[f64], u: &[f64], t: &[f64], bound:
             .position(|a| (a - angle[0]) / total > 0.9)
             .map_or(t[n - 1], |j| t[j] - t[0])
     };
-    let settling_time = err.iter().rposition(|e| *e > bound).map_or(0.0, |j| t[j] - t[0]);
+    let settling_time = err
+        .iter()
+        .rposition(|e| *e > bound)
+        .map_or(0.0, |j| t[j] - t[0]);
     let u_mean = u.iter().map(|v| v.abs()).sum::<f64>() / n as f64;
-    let u_variation_per_sample = u.windows(2).map(|w| (w[1] - w[0]).abs()).sum::<f64>() / (n - 1) as f64;
+    let u_variation_per_sample =
+        u.windows(2).map(|w| (w[1] - w[0]).abs()).sum::<f64>() / (n - 1) as f64;
     // One value per control step: sample 1 + 4k lies in step k.
-    let per_step: Vec<f64> = u.iter().skip(1).step_by(SAMPLES_PER_STEP).copied().collect();
+    let per_step: Vec<f64> = u
+        .iter()
+        .skip(1)
+        .step_by(SAMPLES_PER_STEP)
+        .copied()
+        .collect();
     let u_variation_per_step = if per_step.len() >= 2 {
-        per_step.windows(2).map(|w| (w[1] - w[0]).abs()).sum::<f64>() / (per_step.len() - 1) as f64
+        per_step
+            .windows(2)
+            .map(|w| (w[1] - w[0]).abs())
+            .sum::<f64>()
+            / (per_step.len() - 1) as f64
     } else {
         0.0
     };
@@ -253,7 +275,8 @@ fn aggregate(axes: &[TrialAxis]) -> AxisMetrics {
         settling_time: mean_of(axes.iter().filter(|a| a.in_bounds).map(|a| a.settling_time)),
         u_mean: mean_of(axes.iter().map(|a| a.u_mean)).unwrap_or(f64::NAN),
         u_variation: mean_of(axes.iter().map(|a| a.u_variation_per_step)).unwrap_or(f64::NAN),
-        u_variation_per_sample: mean_of(axes.iter().map(|a| a.u_variation_per_sample)).unwrap_or(f64::NAN),
+        u_variation_per_sample: mean_of(axes.iter().map(|a| a.u_variation_per_sample))
+            .unwrap_or(f64::NAN),
     }
 }
 
@@ -267,7 +290,11 @@ pub fn metrics(trajectories: &[Trajectory], bound: f64) -> EvalReport {
         .iter()
         .map(|tr| trial_axis(&tr.phi, &tr.phi_ref, &tr.u_phi, &tr.t, bound))
         .collect();
-    let successes = theta.iter().zip(&phi).filter(|(a, b)| a.in_bounds && b.in_bounds).count();
+    let successes = theta
+        .iter()
+        .zip(&phi)
+        .filter(|(a, b)| a.in_bounds && b.in_bounds)
+        .count();
     EvalReport {
         trials: trajectories.len(),
         success_rate: successes as f64 / trajectories.len().max(1) as f64,
@@ -302,25 +329,60 @@ impl Default for EvalOptions {
 /// The protocol end to end: trials, then metrics.
 pub fn evaluate(policy: &mut dyn Policy, options: &EvalOptions) -> Result<EvalReport, SimError> {
     if !(options.bound.is_finite() && options.bound > 0.0) {
-        return Err(SimError::InvalidConfig(format!("bound must be > 0, got {}", options.bound)));
+        return Err(SimError::InvalidConfig(format!(
+            "bound must be > 0, got {}",
+            options.bound
+        )));
     }
-    let trajectories = run_trials(policy, &options.env, options.trials, options.seed, options.threads)?;
+    let trajectories = run_trials(
+        policy,
+        &options.env,
+        options.trials,
+        options.seed,
+        options.threads,
+    )?;
     Ok(metrics(&trajectories, options.bound))
 }
 
 impl EvalReport {
     /// The metrics table in the layout of spec §9 (Markdown), under a one-line title.
     pub fn to_table(&self, title: &str) -> String {
-        let f = |v: Option<f64>, digits: usize| v.map_or("—".to_string(), |x| format!("{x:.digits$}"));
+        let f = |v: Option<f64>, digits: usize| {
+            v.map_or("—".to_string(), |x| format!("{x:.digits$}"))
+        };
         let pct = |v: f64| format!("{:.1}", 100.0 * v);
         let rows: Vec<(&str, String, String)> = vec![
-            ("MAE [rad]", f(Some(self.theta.mae), 4), f(Some(self.phi.mae), 4)),
+            (
+                "MAE [rad]",
+                f(Some(self.theta.mae), 4),
+                f(Some(self.phi.mae), 4),
+            ),
             ("MSSE [rad]", f(self.theta.msse, 4), f(self.phi.msse, 4)),
-            ("in bounds ±0.05 [%]", pct(self.theta.in_bounds), pct(self.phi.in_bounds)),
-            ("unsteady [%]", pct(self.theta.unsteady), pct(self.phi.unsteady)),
-            ("rise time [s]", f(self.theta.rise_time, 2), f(self.phi.rise_time, 2)),
-            ("settling time [s]", f(self.theta.settling_time, 2), f(self.phi.settling_time, 2)),
-            ("control magnitude [V]", f(Some(self.theta.u_mean), 3), f(Some(self.phi.u_mean), 3)),
+            (
+                "in bounds ±0.05 [%]",
+                pct(self.theta.in_bounds),
+                pct(self.phi.in_bounds),
+            ),
+            (
+                "unsteady [%]",
+                pct(self.theta.unsteady),
+                pct(self.phi.unsteady),
+            ),
+            (
+                "rise time [s]",
+                f(self.theta.rise_time, 2),
+                f(self.phi.rise_time, 2),
+            ),
+            (
+                "settling time [s]",
+                f(self.theta.settling_time, 2),
+                f(self.phi.settling_time, 2),
+            ),
+            (
+                "control magnitude [V]",
+                f(Some(self.theta.u_mean), 3),
+                f(Some(self.phi.u_mean), 3),
+            ),
             (
                 "control variation [V/step]",
                 f(Some(self.theta.u_variation), 3),
@@ -346,3 +408,116 @@ impl EvalReport {
 
 /// Time between samples [s].
 pub const SAMPLE_PERIOD: f64 = CONTROL_PERIOD / SAMPLES_PER_STEP as f64;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn times(n: usize) -> Vec<f64> {
+        (0..n).map(|j| j as f64 * SAMPLE_PERIOD).collect()
+    }
+
+    #[test]
+    fn ramp_then_hold_has_known_metrics() {
+        // angle rises linearly from 0 to 1 rad over 1 s (80 samples) and holds; reference 1 rad.
+        let t = times(441);
+        let angle: Vec<f64> = t.iter().map(|t| t.min(1.0)).collect();
+        let reference = vec![1.0; 441];
+        let u: Vec<f64> = (0..441)
+            .map(|j| {
+                if j == 0 {
+                    2.0
+                } else {
+                    2.0 + ((j - 1) / 4) as f64
+                }
+            })
+            .collect();
+        let m = trial_axis(&angle, &reference, &u, &t, 0.05);
+        // Σ_{j=0}^{80} (1 − j/80) = 40.5
+        assert!((m.mae - 40.5 / 441.0).abs() < 1e-12, "{}", m.mae);
+        assert!(m.converged && m.in_bounds);
+        assert!(m.final_error.abs() < 1e-12);
+        // first sample with displacement > 0.9: t = 0.9125 s
+        assert!((m.rise_time - 0.9125).abs() < 1e-9, "{}", m.rise_time);
+        // last sample with error > 0.05: t = 0.9375 s (at 0.95 s the error is exactly 0.05)
+        assert!(
+            (m.settling_time - 0.9375).abs() < 1e-9,
+            "{}",
+            m.settling_time
+        );
+        // u steps by 1 V per control step: 109 step differences of 1 V; per sample 109/440.
+        assert!((m.u_variation_per_step - 1.0).abs() < 1e-12);
+        assert!((m.u_variation_per_sample - 109.0 / 440.0).abs() < 1e-12);
+        let mean_u = u.iter().sum::<f64>() / 441.0;
+        assert!((m.u_mean - mean_u).abs() < 1e-12);
+    }
+
+    #[test]
+    fn oscillation_in_the_last_quarter_is_unsteady() {
+        let t = times(441);
+        let angle: Vec<f64> = (0..441)
+            .map(|j| if j > 400 && j % 2 == 0 { 0.03 } else { 0.0 })
+            .collect();
+        let zeros = vec![0.0; 441];
+        let m = trial_axis(&angle, &zeros, &zeros, &t, 0.05);
+        assert!(!m.converged && !m.in_bounds);
+        // a 0.02 rad wiggle converges (≤ 0.025) and ends in bounds
+        let angle: Vec<f64> = (0..441)
+            .map(|j| if j > 400 && j % 2 == 0 { 0.02 } else { 0.0 })
+            .collect();
+        let m = trial_axis(&angle, &zeros, &zeros, &t, 0.05);
+        assert!(m.converged && m.in_bounds);
+    }
+
+    #[test]
+    fn errors_are_wrapped_and_aggregation_counts_the_right_trials() {
+        let t = times(441);
+        let n = t.len();
+        let traj = |theta_end: f64, phi: f64| {
+            let mut tr = Trajectory::with_capacity(n);
+            for &ti in &t {
+                tr.push(
+                    &TrueState {
+                        theta: theta_end,
+                        phi,
+                        t: ti,
+                        ..TrueState::default()
+                    },
+                    [0.0, 0.0],
+                );
+            }
+            tr
+        };
+        // θ = 2π + 0.01 against reference 0 is an error of 0.01 (wrapped).
+        let good = traj(2.0 * std::f64::consts::PI + 0.01, 0.0);
+        let bad = traj(0.3, 0.0);
+        let report = metrics(&[good.clone(), bad, good], 0.05);
+        assert_eq!(report.trials, 3);
+        assert!((report.success_rate - 2.0 / 3.0).abs() < 1e-12);
+        assert!((report.theta.in_bounds - 2.0 / 3.0).abs() < 1e-12);
+        assert_eq!(report.theta.unsteady, 0.0);
+        // MSSE over converged trials: (0.01 + 0.3 + 0.01) / 3
+        assert!((report.theta.msse.unwrap() - 0.32 / 3.0).abs() < 1e-9);
+        assert_eq!(report.phi.in_bounds, 1.0);
+        let json = serde_json::to_value(&report).unwrap();
+        let keys: Vec<&str> = json["theta"]
+            .as_object()
+            .unwrap()
+            .keys()
+            .map(|k| k.as_str())
+            .collect();
+        assert_eq!(
+            keys,
+            [
+                "in_bounds",
+                "mae",
+                "msse",
+                "rise_time",
+                "settling_time",
+                "u_mean",
+                "u_variation",
+                "unsteady"
+            ]
+        );
+    }
+}

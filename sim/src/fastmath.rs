@@ -78,7 +78,13 @@ mod tests {
             let (s, _) = sin_cos(x);
             assert!(ulp_error(s, x.sin()) < 4.0, "x={x}");
         }
-        for special in [0.0, -0.0, std::f64::consts::FRAC_PI_2, std::f64::consts::PI, -std::f64::consts::PI] {
+        for special in [
+            0.0,
+            -0.0,
+            std::f64::consts::FRAC_PI_2,
+            std::f64::consts::PI,
+            -std::f64::consts::PI,
+        ] {
             let (s, c) = sin_cos(special);
             assert!((s - special.sin()).abs() < 1e-15 && (c - special.cos()).abs() < 1e-15);
         }

@@ -245,7 +245,11 @@ mod tests {
         }
         // The legacy sign differs by 2·J1 at ±90°, which is the 17 % of the spec.
         let legacy = PhysParams::new(&i, Friction::NONE, true);
-        let ratio = p.m_theta(std::f64::consts::FRAC_PI_2) / legacy.m_theta(std::f64::consts::FRAC_PI_2);
-        assert!((ratio - 1.0).abs() > 0.16 && (ratio - 1.0).abs() < 0.25, "{ratio}");
+        let ratio =
+            p.m_theta(std::f64::consts::FRAC_PI_2) / legacy.m_theta(std::f64::consts::FRAC_PI_2);
+        assert!(
+            (ratio - 1.0).abs() > 0.16 && (ratio - 1.0).abs() < 0.25,
+            "{ratio}"
+        );
     }
 }

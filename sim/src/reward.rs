@@ -37,7 +37,11 @@ impl RewardKind {
     ];
 
     pub fn name(self) -> &'static str {
-        Self::ALL.iter().find(|(_, k)| *k == self).map(|(n, _)| *n).unwrap_or("?")
+        Self::ALL
+            .iter()
+            .find(|(_, k)| *k == self)
+            .map(|(n, _)| *n)
+            .unwrap_or("?")
     }
 }
 
@@ -140,14 +144,22 @@ impl RewardConfig {
         ];
         for (name, v) in fields {
             if !v.is_finite() {
-                return Err(SimError::InvalidConfig(format!("reward weight {name} = {v} is not finite")));
+                return Err(SimError::InvalidConfig(format!(
+                    "reward weight {name} = {v} is not finite"
+                )));
             }
         }
         if self.k <= 0.0 {
-            return Err(SimError::InvalidConfig(format!("reward scale k must be > 0, got {}", self.k)));
+            return Err(SimError::InvalidConfig(format!(
+                "reward scale k must be > 0, got {}",
+                self.k
+            )));
         }
         if self.bound < 0.0 {
-            return Err(SimError::InvalidConfig(format!("reward bound must be ≥ 0, got {}", self.bound)));
+            return Err(SimError::InvalidConfig(format!(
+                "reward bound must be ≥ 0, got {}",
+                self.bound
+            )));
         }
         Ok(())
     }
@@ -177,12 +189,14 @@ impl RewardConfig {
         let (et, ep) = (e_theta.abs(), e_phi.abs());
         match self.kind {
             RewardKind::Quadratic => quadratic(),
-            RewardKind::Absolute => -(self.q_theta * et
-                + self.q_phi * ep
-                + self.q_theta_dot * theta_dot.abs()
-                + self.q_phi_dot * phi_dot.abs()
-                + self.p_theta * a_theta.abs()
-                + self.p_phi * a_phi.abs()),
+            RewardKind::Absolute => {
+                -(self.q_theta * et
+                    + self.q_phi * ep
+                    + self.q_theta_dot * theta_dot.abs()
+                    + self.q_phi_dot * phi_dot.abs()
+                    + self.p_theta * a_theta.abs()
+                    + self.p_phi * a_phi.abs())
+            }
             RewardKind::Normalized => {
                 let nt = et / self.k;
                 let np = ep / self.k;
@@ -240,12 +254,24 @@ mod tests {
         let qe = q - 10.0 * (1.0 - (-0.05f64).exp()) - 10.0 * (1.0 - (-0.2f64).exp());
         assert_relative_eq!(eval(RewardKind::QuadraticExp, false), qe, epsilon = 1e-12);
         // QP (b = 0.2): |e_φ| = 0.2 is not > 0.2, |e_θ| = 0.1 neither → no penalty
-        assert_relative_eq!(eval(RewardKind::QuadraticPenalty, false), q, epsilon = 1e-12);
+        assert_relative_eq!(
+            eval(RewardKind::QuadraticPenalty, false),
+            q,
+            epsilon = 1e-12
+        );
         // QB (b = 0.05): neither inside → no bonus
         assert_relative_eq!(eval(RewardKind::QuadraticBonus, false), q, epsilon = 1e-12);
         // QEP: only at the last step
-        assert_relative_eq!(eval(RewardKind::QuadraticEndPenalty, false), q, epsilon = 1e-12);
-        assert_relative_eq!(eval(RewardKind::QuadraticEndPenalty, true), q - 100.0, epsilon = 1e-12);
+        assert_relative_eq!(
+            eval(RewardKind::QuadraticEndPenalty, false),
+            q,
+            epsilon = 1e-12
+        );
+        assert_relative_eq!(
+            eval(RewardKind::QuadraticEndPenalty, true),
+            q - 100.0,
+            epsilon = 1e-12
+        );
     }
 
     #[test]

@@ -47,7 +47,8 @@ impl Scenario {
         vec![
             Scenario {
                 name: "step",
-                description: "θ_ref = 60°, φ_ref = 0°, start (0°, 20°) at rest, 200 RPM, frictionless",
+                description:
+                    "θ_ref = 60°, φ_ref = 0°, start (0°, 20°) at rest, 200 RPM, frictionless",
                 config: scheduled(constant(deg(60.0)), constant(0.0), 0.0, deg(20.0), 200.0),
             },
             Scenario {
@@ -82,7 +83,8 @@ impl Scenario {
             },
             Scenario {
                 name: "fl-check",
-                description: "θ_ref = 45°, φ_ref = −60°, start at rest at 0°, 300 RPM, friction Table 3",
+                description:
+                    "θ_ref = 45°, φ_ref = −60°, start at rest at 0°, 300 RPM, friction Table 3",
                 config: EnvConfig {
                     friction: FrictionPreset::Table3,
                     ..scheduled(constant(deg(45.0)), constant(deg(-60.0)), 0.0, 0.0, 300.0)
@@ -106,16 +108,23 @@ impl Scenario {
     }
 
     pub fn by_name(name: &str) -> Result<Scenario, SimError> {
-        Scenario::all().into_iter().find(|s| s.name == name).ok_or_else(|| SimError::UnknownName {
-            kind: "scenario",
-            name: name.to_string(),
-            known: "step, multi-step, sine, fl-check, varying-disk, varying-disk-fast",
-        })
+        Scenario::all()
+            .into_iter()
+            .find(|s| s.name == name)
+            .ok_or_else(|| SimError::UnknownName {
+                kind: "scenario",
+                name: name.to_string(),
+                known: "step, multi-step, sine, fl-check, varying-disk, varying-disk-fast",
+            })
     }
 
     /// The scenario's episode under `policy` (441 samples), with `adjust` applied to its config
     /// (e.g. a different substep count or the legacy inertia sign).
-    pub fn rollout(&self, policy: &mut dyn Policy, adjust: impl FnOnce(&mut EnvConfig)) -> Result<Trajectory, SimError> {
+    pub fn rollout(
+        &self,
+        policy: &mut dyn Policy,
+        adjust: impl FnOnce(&mut EnvConfig),
+    ) -> Result<Trajectory, SimError> {
         let mut config = self.config.clone();
         adjust(&mut config);
         Ok(run_trials(policy, &config, 1, 0, 1)?.remove(0))

@@ -1,0 +1,231 @@
+//! The batched environment's contract: determinism, autoreset, observations, bad input; and the
+//! FL baseline under the evaluation protocol.
+
+use gyro_sim::batch::{BatchEnv, MAX_BATCH, OBS_DIM};
+use gyro_sim::config::{EnvConfig, Randomization};
+use gyro_sim::eval::{evaluate, EvalOptions};
+use gyro_sim::policy::FlController;
+use gyro_sim::{Scenario, SimError};
+
+/// A deterministic, instance- and step-dependent action, the same whatever the batch layout.
+fn action(instance: usize, step: usize) -> [f32; 2] {
+    let x = (instance as f32 * 0.618 + step as f32 * 0.377).sin();
+    let y = (instance as f32 * 1.37 - step as f32 * 0.211).cos();
+    [1.3 * x, 0.9 * y]
+}
+
+/// Observations, rewards and flags of the first `n` instances over `steps` steps.
+fn run(
+    config: &EnvConfig,
+    batch: usize,
+    threads: usize,
+    steps: usize,
+    n: usize,
+) -> Vec<(Vec<f32>, Vec<f32>, Vec<u8>)> {
+    let mut env = BatchEnv::new(config.clone(), batch, 42, threads).unwrap();
+    let mut out = vec![];
+    let first = env.reset();
+    out.push((
+        first.observations[..n * OBS_DIM].to_vec(),
+        first.rewards[..n].to_vec(),
+        first.first[..n].to_vec(),
+    ));
+    for k in 0..steps {
+        let actions: Vec<f32> = (0..batch).flat_map(|i| action(i, k)).collect();
+        let o = env.step(&actions).unwrap();
+        out.push((
+            o.observations[..n * OBS_DIM].to_vec(),
+            o.rewards[..n].to_vec(),
+            o.truncated[..n].to_vec(),
+        ));
+    }
+    out
+}
+
+#[test]
+fn same_seed_and_index_give_the_same_episodes_whatever_the_batch_and_threads() {
+    for config in [
+        EnvConfig::default(),
+        EnvConfig {
+            randomization: Randomization::Report,
+            ..EnvConfig::default()
+        },
+    ] {
+        // 250 steps cross two autoresets.
+        let reference = run(&config, 13, 1, 250, 13);
+        assert_eq!(reference, run(&config, 4096, 1, 250, 13));
+        assert_eq!(reference, run(&config, 4096, 2, 250, 13));
+        assert_eq!(reference, run(&config, 777, 3, 250, 13));
+        // and different seeds give different episodes
+        let mut other = BatchEnv::new(config.clone(), 13, 43, 1).unwrap();
+        assert_ne!(reference[0].0, other.reset().observations);
+    }
+}
+
+#[test]
+fn autoreset_returns_the_final_observation_then_ignores_the_next_action() {
+    let config = EnvConfig {
+        episode_steps: 3,
+        ..EnvConfig::default()
+    };
+    let mut a = BatchEnv::new(config.clone(), 2, 9, 1).unwrap();
+    let mut b = BatchEnv::new(config, 2, 9, 1).unwrap();
+    let start = a.reset().observations.clone();
+    b.reset();
+    for k in 0..3 {
+        let oa = a.step(&[0.5, -0.5, 0.1, 0.2]).unwrap().clone();
+        let ob = b.step(&[0.5, -0.5, 0.1, 0.2]).unwrap().clone();
+        assert_eq!(oa.observations, ob.observations);
+        assert_eq!(oa.truncated, if k == 2 { vec![1, 1] } else { vec![0, 0] });
+        assert_eq!(oa.first, vec![0, 0]);
+        assert_eq!(
+            oa.terminated,
+            vec![0, 0],
+            "time limits are truncations, never terminations"
+        );
+        assert_ne!(oa.observations, start);
+    }
+    // The step after truncation resets: the action is ignored, reward 0, first = 1.
+    let oa = a.step(&[1.0, 1.0, -1.0, -1.0]).unwrap().clone();
+    let ob = b.step(&[-0.3, 0.0, 0.7, 0.0]).unwrap().clone();
+    assert_eq!(oa.observations, ob.observations);
+    assert_eq!(oa.first, vec![1, 1]);
+    assert_eq!(oa.rewards, vec![0.0, 0.0]);
+    assert_eq!(oa.truncated, vec![0, 0]);
+    assert_ne!(oa.observations, start, "the new episode is a fresh draw");
+    assert_eq!(a.episode_step(0), Some(0));
+    // … and the episode after it runs normally.
+    let oa = a.step(&[0.0; 4]).unwrap();
+    assert_eq!(oa.first, vec![0, 0]);
+    assert_eq!(a.episode_step(0), Some(1));
+}
+
+#[test]
+fn observations_are_normalized_and_consistent_with_the_state() {
+    let mut env = BatchEnv::new(EnvConfig::default(), 500, 3, 1).unwrap();
+    env.reset();
+    let mut states = Vec::new();
+    for k in 0..120 {
+        let actions: Vec<f32> = (0..500).flat_map(|i| action(i, k)).collect();
+        let out = env.step(&actions).unwrap().clone();
+        env.true_states(&mut states);
+        for (i, s) in states.iter().enumerate() {
+            let o = &out.observations[i * OBS_DIM..(i + 1) * OBS_DIM];
+            assert!(o.iter().all(|v| (-1.0..=1.0).contains(v)), "{o:?}");
+            assert!(
+                (o[0] as f64 - s.theta.cos()).abs() < 1e-6
+                    && (o[1] as f64 - s.theta.sin()).abs() < 1e-6
+            );
+            assert!(
+                (o[3] as f64 - s.phi.cos()).abs() < 1e-6
+                    && (o[4] as f64 - s.phi.sin()).abs() < 1e-6
+            );
+            assert!((o[6] as f64 * std::f64::consts::PI - s.theta_ref).abs() < 1e-5);
+            assert!(out.rewards[i] <= 0.0 && out.rewards[i].is_finite());
+        }
+    }
+}
+
+#[test]
+fn bad_input_is_a_clear_error_and_changes_nothing() {
+    let mut env = BatchEnv::new(EnvConfig::default(), 3, 1, 1).unwrap();
+    let mut twin = BatchEnv::new(EnvConfig::default(), 3, 1, 1).unwrap();
+    env.reset();
+    twin.reset();
+    let err = env.step(&[0.0, 0.0, f32::NAN, 0.0, 0.0, 0.0]).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            SimError::NonFiniteAction {
+                instance: 1,
+                component: 0,
+                ..
+            }
+        ),
+        "{err}"
+    );
+    let err = env
+        .step(&[0.0, f32::INFINITY, 0.0, 0.0, 0.0, 0.0])
+        .unwrap_err();
+    assert!(err.to_string().contains("not finite"), "{err}");
+    let err = env.step(&[0.0; 5]).unwrap_err();
+    assert_eq!(
+        err,
+        SimError::ActionShape {
+            expected: 6,
+            got: 5
+        }
+    );
+    assert!(err.to_string().contains("expected 6"));
+    // nothing changed: the next valid step equals the twin's
+    let good = [0.2, -0.1, 0.3, 0.0, -1.0, 1.0];
+    assert_eq!(
+        env.step(&good).unwrap().observations,
+        twin.step(&good).unwrap().observations
+    );
+
+    for n in [0, MAX_BATCH + 1, usize::MAX] {
+        let err = BatchEnv::new(EnvConfig::default(), n, 0, 1)
+            .err()
+            .expect("must fail");
+        assert!(matches!(err, SimError::InvalidBatchSize { .. }), "{err}");
+    }
+    let err = Scenario::by_name("stepp").unwrap_err().to_string();
+    assert!(err.contains("stepp") && err.contains("fl-check"), "{err}");
+    assert!("table4"
+        .parse::<gyro_sim::params::FrictionPreset>()
+        .is_err());
+    let bad = EnvConfig {
+        episode_steps: 0,
+        ..EnvConfig::default()
+    };
+    assert!(BatchEnv::new(bad, 1, 0, 1).is_err());
+}
+
+#[test]
+fn fl_evaluation_reproduces_the_reference_protocol() {
+    let report = evaluate(&mut FlController::default(), &EvalOptions::default()).unwrap();
+    assert_eq!(report.trials, 200);
+    assert!(report.success_rate >= 0.99, "{report:?}");
+    // independent reference of this protocol: θ MAE 0.225–0.255 rad, settling 1.75–1.81 s
+    assert!(
+        (0.20..0.27).contains(&report.theta.mae),
+        "θ MAE {}",
+        report.theta.mae
+    );
+    let settling = report.theta.settling_time.unwrap();
+    assert!((1.65..1.95).contains(&settling), "θ settling {settling}");
+    assert!(report.theta.msse.unwrap() < 1e-3 && report.phi.msse.unwrap() < 1e-3);
+    // The same seed gives the same numbers; multi-threaded evaluation too.
+    let again = evaluate(
+        &mut FlController::default(),
+        &EvalOptions {
+            threads: 2,
+            ..EvalOptions::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(report, again);
+}
+
+#[test]
+fn fl_degrades_under_report_randomization() {
+    let nominal = evaluate(&mut FlController::default(), &EvalOptions::default()).unwrap();
+    let randomized = evaluate(
+        &mut FlController::default(),
+        &EvalOptions {
+            env: EnvConfig {
+                randomization: Randomization::Report,
+                ..EnvConfig::default()
+            },
+            ..EvalOptions::default()
+        },
+    )
+    .unwrap();
+    // Coulomb friction up to 0.05 N m against a model without it leaves steady-state errors.
+    assert!(
+        randomized.success_rate < nominal.success_rate - 0.2,
+        "{randomized:?}"
+    );
+    assert!(randomized.theta.msse.unwrap() > 10.0 * nominal.theta.msse.unwrap().max(1e-6));
+}
