@@ -1,1 +1,48 @@
+//! Protocol buffers and generated gRPC code (tonic, prost) of the gyro services.
+//!
+//! - [`sim::v1`]: the batched simulator service `gyro.sim.v1.Simulator`;
+//! - [`FILE_DESCRIPTOR_SET`]: the encoded descriptors, for gRPC reflection.
 
+pub mod sim {
+    pub mod v1 {
+        tonic::include_proto!("gyro.sim.v1");
+    }
+}
+
+/// Encoded `FileDescriptorSet` of every .proto in this crate (serve it with tonic-reflection).
+pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("gyro_descriptor");
+
+#[cfg(test)]
+mod tests {
+    use super::sim::v1::*;
+    use prost::Message;
+
+    #[test]
+    fn step_messages_round_trip_with_packed_arrays() {
+        let msg = StepResponse {
+            observations: vec![0.5; 18],
+            rewards: vec![-1.0, 0.0],
+            terminated: vec![0, 0],
+            truncated: vec![1, 0],
+            first: vec![0, 1],
+        };
+        let bytes = msg.encode_to_vec();
+        // packed: 18 floats = 72 bytes plus a few bytes of tags and lengths
+        assert!(bytes.len() < 72 + 8 + 30, "{}", bytes.len());
+        assert_eq!(StepResponse::decode(bytes.as_slice()).unwrap(), msg);
+        assert!(
+            StepResponse::decode(&b"\xff\xff\xff"[..]).is_err(),
+            "garbage is an error, not a panic"
+        );
+    }
+
+    #[test]
+    fn descriptor_set_names_the_service() {
+        let set = prost_types_free_check(super::FILE_DESCRIPTOR_SET);
+        assert!(set, "descriptor set must mention gyro.sim.v1.Simulator");
+    }
+
+    fn prost_types_free_check(bytes: &[u8]) -> bool {
+        bytes.windows(9).any(|w| w == b"Simulator")
+    }
+}

@@ -1,1 +1,57 @@
-fn main() {}
+//! `gyro-server`: the gyroscope simulation-and-training server and its headless commands.
+
+mod bench;
+mod envargs;
+mod plot;
+mod sim_commands;
+mod up;
+
+use clap::{Parser, Subcommand};
+
+/// The gyroscope simulation-and-training server.
+///
+/// Start here: `gyro-server up` runs everything on this machine. The other commands are headless
+/// tools that print to stdout: one trajectory (`rollout`), the evaluation protocol (`eval`), and
+/// throughput benchmarks (`bench`).
+#[derive(Parser, Debug)]
+#[command(name = "gyro-server", version, about, long_about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Start the all-in-one server on this machine and print where to look.
+    Up(up::UpArgs),
+    /// Run one named scenario with a controller and print its trajectory (441 samples).
+    Rollout(sim_commands::RolloutArgs),
+    /// Evaluate a controller with the evaluation protocol (200 seeded trials) and print the metrics.
+    Eval(sim_commands::EvalArgs),
+    /// Measure throughput.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+}
+
+fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Up(args) => up::run(args),
+        Command::Rollout(args) => sim_commands::rollout(args),
+        Command::Eval(args) => sim_commands::eval(args),
+        Command::Bench(cmd) => bench::run(cmd),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::from(2)
+        }
+    }
+}

@@ -19,6 +19,9 @@
 //! rule of dm_env_rpc, EnvPool and Gymnasium). [`BatchEnv::reset`] resets every instance at once
 //! and also reports `first = 1`.
 
+// Lane loops index several arrays in lockstep on purpose: that is the shape the vectorizer needs.
+#![allow(clippy::needless_range_loop, clippy::manual_memcpy)]
+
 use rand::SeedableRng;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use rayon::prelude::*;
@@ -120,6 +123,17 @@ struct Block {
     len: usize,
 }
 
+fn wide_kernel_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 /// Mixes (seed, index) into the seed of an instance's RNG (SplitMix64 finalizer on each part).
 pub fn instance_seed(seed: u64, index: u64) -> u64 {
     fn mix(mut z: u64) -> u64 {
@@ -139,6 +153,8 @@ struct StepCtx<'a> {
     legacy: bool,
     disk_amp: f64,
     disk_w: f64,
+    /// Run the integration kernel compiled for AVX2 + FMA (detected at run time).
+    wide_kernel: bool,
 }
 
 impl Block {
@@ -174,6 +190,7 @@ impl Block {
         b
     }
 
+    #[inline(always)]
     fn params(&self, l: usize, legacy: bool) -> PhysParams {
         PhysParams {
             j1: self.j1[l],
@@ -285,6 +302,38 @@ impl Block {
         }
     }
 
+    /// Runs [`Self::integrate`] compiled for the widest vector unit this CPU has. Both versions
+    /// execute the same IEEE operations (Rust never fuses a·b + c on its own), so results are
+    /// bit-identical whichever runs.
+    #[inline(always)]
+    fn integrate_dispatch(
+        &mut self,
+        ctx: &StepCtx,
+        tq_theta: &Lanes,
+        tq_phi: &Lanes,
+        record: impl FnMut(usize, &Block),
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if ctx.wide_kernel {
+            // SAFETY: `wide_kernel` is set only after detecting AVX2 and FMA on this CPU.
+            unsafe { self.integrate_avx2(ctx, tq_theta, tq_phi, record) };
+            return;
+        }
+        self.integrate(ctx, tq_theta, tq_phi, record)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn integrate_avx2(
+        &mut self,
+        ctx: &StepCtx,
+        tq_theta: &Lanes,
+        tq_phi: &Lanes,
+        record: impl FnMut(usize, &Block),
+    ) {
+        self.integrate(ctx, tq_theta, tq_phi, record)
+    }
+
     /// Integrates one control step; `record(sample, block)` sees the state after each quarter.
     #[inline(always)]
     fn integrate(
@@ -389,10 +438,10 @@ impl Block {
         }
         let len = self.len;
         match samples.as_deref_mut() {
-            None => self.integrate(ctx, &tq_theta, &tq_phi, |_, _| {}),
+            None => self.integrate_dispatch(ctx, &tq_theta, &tq_phi, |_, _| {}),
             Some(buf) => {
                 let ctx_cfg = cfg;
-                self.integrate(ctx, &tq_theta, &tq_phi, |sample, b| {
+                self.integrate_dispatch(ctx, &tq_theta, &tq_phi, |sample, b| {
                     for l in 0..len {
                         let mut s = b.true_state(l, ctx_cfg);
                         s.t += (sample + 1) as f64 * CONTROL_PERIOD / SAMPLES_PER_STEP as f64;
@@ -496,6 +545,8 @@ pub struct BatchEnv {
     pool: Option<rayon::ThreadPool>,
     /// Step on the calling thread (threads = 1).
     single_thread: bool,
+    /// Use the AVX2 build of the integration kernel.
+    wide_kernel: bool,
     out: StepBuffers,
     samples: Vec<TrueState>,
 }
@@ -559,9 +610,16 @@ impl BatchEnv {
             blocks,
             pool,
             single_thread: threads == 1,
+            wide_kernel: wide_kernel_available(),
             out: StepBuffers::with_len(len),
             samples: Vec::new(),
         })
+    }
+
+    /// Use the portable kernel even where AVX2 is available (to check they agree bit for bit).
+    #[doc(hidden)]
+    pub fn use_portable_kernel(&mut self) {
+        self.wide_kernel = false;
     }
 
     pub fn config(&self) -> &EnvConfig {
@@ -635,7 +693,7 @@ impl BatchEnv {
         &mut self,
         actions: &[f32],
     ) -> Result<(&StepBuffers, &[TrueState]), SimError> {
-        if self.config.substeps as usize % SAMPLES_PER_STEP != 0 {
+        if !(self.config.substeps as usize).is_multiple_of(SAMPLES_PER_STEP) {
             return Err(SimError::InvalidConfig(format!(
                 "recording needs substeps divisible by {SAMPLES_PER_STEP}, got {}",
                 self.config.substeps
@@ -657,6 +715,7 @@ impl BatchEnv {
             legacy: self.config.legacy_inertia_sign,
             disk_amp,
             disk_w,
+            wide_kernel: self.wide_kernel,
         };
         let out = &mut self.out;
         let sample_chunk = if record { LANES * SAMPLES_PER_STEP } else { 1 };
@@ -704,6 +763,23 @@ impl BatchEnv {
             Some(pool) => pool.install(run),
             None => run(),
         }
+    }
+
+    /// Bytes this environment holds: instance blocks, their RNGs and the output buffers.
+    pub fn memory_bytes(&self) -> usize {
+        let blocks = self.blocks.capacity() * std::mem::size_of::<Block>()
+            + self
+                .blocks
+                .iter()
+                .map(|b| b.rng.capacity() * std::mem::size_of::<Xoshiro256PlusPlus>())
+                .sum::<usize>();
+        let out = &self.out;
+        let buffers = (out.observations.capacity() + out.rewards.capacity()) * 4
+            + out.terminated.capacity()
+            + out.truncated.capacity()
+            + out.first.capacity()
+            + self.samples.capacity() * std::mem::size_of::<TrueState>();
+        blocks + buffers
     }
 
     /// True states of all instances (for model-based controllers such as FL).

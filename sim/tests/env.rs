@@ -229,3 +229,22 @@ fn fl_degrades_under_report_randomization() {
     );
     assert!(randomized.theta.msse.unwrap() > 10.0 * nominal.theta.msse.unwrap().max(1e-6));
 }
+
+#[test]
+fn vector_and_portable_kernels_agree_bit_for_bit() {
+    let config = EnvConfig {
+        randomization: Randomization::Report,
+        ..EnvConfig::default()
+    };
+    let mut wide = BatchEnv::new(config.clone(), 37, 5, 1).unwrap();
+    let mut portable = BatchEnv::new(config, 37, 5, 1).unwrap();
+    portable.use_portable_kernel();
+    assert_eq!(wide.reset().observations, portable.reset().observations);
+    for k in 0..230 {
+        let actions: Vec<f32> = (0..37).flat_map(|i| action(i, k)).collect();
+        let a = wide.step(&actions).unwrap().clone();
+        let b = portable.step(&actions).unwrap().clone();
+        assert_eq!(a.observations, b.observations, "step {k}");
+        assert_eq!(a.rewards, b.rewards);
+    }
+}

@@ -1,0 +1,13 @@
+//! Compiles the .proto files with a vendored protoc, so nothing beyond the Rust toolchain is needed.
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let protoc = protoc_bin_vendored::protoc_bin_path()?;
+    // SAFETY: build scripts are single-threaded; the variable is read by the code generator below.
+    unsafe { std::env::set_var("PROTOC", protoc) };
+    let out_dir = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
+    tonic_prost_build::configure()
+        .file_descriptor_set_path(out_dir.join("gyro_descriptor.bin"))
+        .compile_protos(&["proto/gyro/sim/v1/sim.proto"], &["proto"])?;
+    println!("cargo:rerun-if-changed=proto");
+    Ok(())
+}

@@ -1,0 +1,174 @@
+//! The headless commands as a user runs them: real processes, real output, real errors.
+
+use std::process::{Command, Output};
+
+fn gyro(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_gyro-server"))
+        .args(args)
+        .output()
+        .expect("gyro-server runs")
+}
+
+fn stdout_json(out: &Output) -> serde_json::Value {
+    assert!(
+        out.status.success(),
+        "stderr: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("stdout is JSON")
+}
+
+#[test]
+fn rollout_prints_the_documented_json_and_draws_a_plot() {
+    let dir = std::env::temp_dir().join(format!("gyro-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let svg = dir.join("step.svg");
+    let out = gyro(&[
+        "rollout",
+        "--policy",
+        "fl",
+        "--scenario",
+        "step",
+        "--plot",
+        svg.to_str().unwrap(),
+    ]);
+    let v = stdout_json(&out);
+    let mut keys: Vec<&str> = v.as_object().unwrap().keys().map(|k| k.as_str()).collect();
+    keys.sort();
+    assert_eq!(
+        keys,
+        [
+            "omega",
+            "phi",
+            "phi_dot",
+            "phi_ref",
+            "t",
+            "theta",
+            "theta_dot",
+            "theta_ref",
+            "u_phi",
+            "u_theta"
+        ]
+    );
+    for k in keys {
+        assert_eq!(v[k].as_array().unwrap().len(), 441, "{k}");
+    }
+    assert!((v["t"][440].as_f64().unwrap() - 5.5).abs() < 1e-9);
+    assert!((v["theta_ref"][0].as_f64().unwrap() - 60f64.to_radians()).abs() < 1e-12);
+    let plot = std::fs::read_to_string(&svg).unwrap();
+    assert!(
+        plot.starts_with("<svg") && plot.contains("polyline"),
+        "an SVG with lines"
+    );
+    let csv = gyro(&["rollout", "--scenario", "fl-check", "--format", "csv"]);
+    assert!(csv.status.success());
+    let text = String::from_utf8(csv.stdout).unwrap();
+    assert_eq!(text.lines().count(), 442);
+    assert!(
+        text.starts_with("t,theta,theta_dot,phi,phi_dot,theta_ref,phi_ref,omega,u_theta,u_phi\n")
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn eval_prints_the_schema_and_the_table() {
+    let v = stdout_json(&gyro(&[
+        "eval", "--policy", "fl", "--trials", "20", "--json",
+    ]));
+    assert_eq!(v["trials"], 20);
+    assert!(v["success_rate"].as_f64().unwrap() > 0.9);
+    for axis in ["theta", "phi"] {
+        let mut keys: Vec<&str> = v[axis]
+            .as_object()
+            .unwrap()
+            .keys()
+            .map(|k| k.as_str())
+            .collect();
+        keys.sort();
+        assert_eq!(
+            keys,
+            [
+                "in_bounds",
+                "mae",
+                "msse",
+                "rise_time",
+                "settling_time",
+                "u_mean",
+                "u_variation",
+                "unsteady"
+            ]
+        );
+    }
+    let table = gyro(&[
+        "eval",
+        "--trials",
+        "10",
+        "--friction",
+        "table3",
+        "--legacy-inertia-sign",
+        "--no-saturation",
+    ]);
+    assert!(table.status.success());
+    let text = String::from_utf8(table.stdout).unwrap();
+    assert!(
+        text.contains("| MAE [rad] |")
+            && text.contains("settling time")
+            && text.contains("legacy inertia sign")
+    );
+}
+
+#[test]
+fn bad_input_is_a_clear_error_without_a_panic() {
+    for args in [
+        vec!["eval", "--policy", "td4"],
+        vec!["eval", "--randomization", "reprot"],
+        vec!["eval", "--friction", "table4"],
+        vec!["eval", "--trials", "0"],
+        vec!["eval", "--substeps", "0"],
+        vec!["rollout", "--scenario", "stepp"],
+        vec!["bench", "sim", "--batch", "0"],
+        vec!["bench", "sim", "--batch", "999999999999"],
+        vec!["bench", "sim", "--seconds", "nan"],
+    ] {
+        let out = gyro(&args);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {stderr}");
+        assert!(stderr.starts_with("error:"), "{args:?}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
+    }
+}
+
+#[test]
+fn bench_sim_reports_steps_per_second_for_both_models() {
+    let v = stdout_json(&gyro(&[
+        "bench",
+        "sim",
+        "--batch",
+        "256",
+        "--seconds",
+        "0.05",
+        "--json",
+    ]));
+    assert!(v["env_steps_per_s"].as_f64().unwrap() > 0.0);
+    let models: Vec<&str> = v["results"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["model"].as_str().unwrap())
+        .collect();
+    assert_eq!(models, ["none", "report"]);
+    assert!(v["env_bytes"].as_u64().unwrap() > 256 * 100);
+}
+
+#[test]
+fn up_says_what_it_runs_and_stops_when_asked() {
+    let out = gyro(&["up", "--duration", "0.5", "--batch", "64"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert!(text.contains("no training happens"), "{text}");
+    assert!(text.contains("eval: success rate"), "{text}");
+}
