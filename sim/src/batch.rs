@@ -302,38 +302,6 @@ impl Block {
         }
     }
 
-    /// Runs [`Self::integrate`] compiled for the widest vector unit this CPU has. Both versions
-    /// execute the same IEEE operations (Rust never fuses a·b + c on its own), so results are
-    /// bit-identical whichever runs.
-    #[inline(always)]
-    fn integrate_dispatch(
-        &mut self,
-        ctx: &StepCtx,
-        tq_theta: &Lanes,
-        tq_phi: &Lanes,
-        record: impl FnMut(usize, &Block),
-    ) {
-        #[cfg(target_arch = "x86_64")]
-        if ctx.wide_kernel {
-            // SAFETY: `wide_kernel` is set only after detecting AVX2 and FMA on this CPU.
-            unsafe { self.integrate_avx2(ctx, tq_theta, tq_phi, record) };
-            return;
-        }
-        self.integrate(ctx, tq_theta, tq_phi, record)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn integrate_avx2(
-        &mut self,
-        ctx: &StepCtx,
-        tq_theta: &Lanes,
-        tq_phi: &Lanes,
-        record: impl FnMut(usize, &Block),
-    ) {
-        self.integrate(ctx, tq_theta, tq_phi, record)
-    }
-
     /// Integrates one control step; `record(sample, block)` sees the state after each quarter.
     #[inline(always)]
     fn integrate(
@@ -412,8 +380,58 @@ impl Block {
         }
     }
 
+    /// Runs [`Self::step`] compiled for the widest vector unit this CPU has. Both builds execute
+    /// the same IEEE operations (Rust never fuses a·b + c on its own), so results are bit-identical
+    /// whichever runs.
+    #[allow(clippy::too_many_arguments)]
+    fn step_dispatch(
+        &mut self,
+        ctx: &StepCtx,
+        actions: &[f32],
+        obs: &mut [f32],
+        rewards: &mut [f32],
+        terminated: &mut [u8],
+        truncated: &mut [u8],
+        first: &mut [u8],
+        samples: Option<&mut [TrueState]>,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if ctx.wide_kernel {
+            // SAFETY: `wide_kernel` is set only after detecting AVX2 and FMA on this CPU.
+            unsafe {
+                self.step_avx2(
+                    ctx, actions, obs, rewards, terminated, truncated, first, samples,
+                )
+            };
+            return;
+        }
+        self.step(
+            ctx, actions, obs, rewards, terminated, truncated, first, samples,
+        )
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn step_avx2(
+        &mut self,
+        ctx: &StepCtx,
+        actions: &[f32],
+        obs: &mut [f32],
+        rewards: &mut [f32],
+        terminated: &mut [u8],
+        truncated: &mut [u8],
+        first: &mut [u8],
+        samples: Option<&mut [TrueState]>,
+    ) {
+        self.step(
+            ctx, actions, obs, rewards, terminated, truncated, first, samples,
+        )
+    }
+
     /// Steps every lane; writes observations, rewards and flags for the block's instances.
     #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
     fn step(
         &mut self,
         ctx: &StepCtx,
@@ -438,10 +456,10 @@ impl Block {
         }
         let len = self.len;
         match samples.as_deref_mut() {
-            None => self.integrate_dispatch(ctx, &tq_theta, &tq_phi, |_, _| {}),
+            None => self.integrate(ctx, &tq_theta, &tq_phi, |_, _| {}),
             Some(buf) => {
                 let ctx_cfg = cfg;
-                self.integrate_dispatch(ctx, &tq_theta, &tq_phi, |sample, b| {
+                self.integrate(ctx, &tq_theta, &tq_phi, |sample, b| {
                     for l in 0..len {
                         let mut s = b.true_state(l, ctx_cfg);
                         s.t += (sample + 1) as f64 * CONTROL_PERIOD / SAMPLES_PER_STEP as f64;
@@ -466,13 +484,23 @@ impl Block {
                 self.phi_dot[l] = self.phi_dot[l].clamp(-MAX_GIMBAL_SPEED, MAX_GIMBAL_SPEED);
             }
         }
+        // Observation trigonometry for every lane at once (vectorizes); reset lanes redo theirs.
+        let (mut sin_t, mut cos_t, mut sin_p, mut cos_p) =
+            ([0.0; LANES], [0.0; LANES], [0.0; LANES], [0.0; LANES]);
+        for l in 0..LANES {
+            (sin_t[l], cos_t[l]) = sin_cos(self.theta[l]);
+            (sin_p[l], cos_p[l]) = sin_cos(self.phi[l]);
+        }
         for l in 0..len {
             terminated[l] = 0;
-            if self.done[l] {
+            let s = if self.done[l] {
                 self.reset_lane(l, cfg);
+                (sin_t[l], cos_t[l]) = sin_cos(self.theta[l]);
+                (sin_p[l], cos_p[l]) = sin_cos(self.phi[l]);
                 rewards[l] = 0.0;
                 truncated[l] = 0;
                 first[l] = 1;
+                self.true_state(l, cfg)
             } else {
                 self.step[l] += 1;
                 let s = self.true_state(l, cfg);
@@ -490,11 +518,15 @@ impl Block {
                 truncated[l] = last as u8;
                 first[l] = 0;
                 self.done[l] = last;
-            }
-            self.write_obs(l, cfg, &mut obs[l * OBS_DIM..(l + 1) * OBS_DIM]);
+                s
+            };
+            write_obs(
+                &s,
+                [sin_t[l], cos_t[l], sin_p[l], cos_p[l]],
+                &mut obs[l * OBS_DIM..(l + 1) * OBS_DIM],
+            );
             if let Some(buf) = samples.as_deref_mut() {
                 // After a reset the whole step's samples are the new start state.
-                let s = self.true_state(l, cfg);
                 if first[l] == 1 {
                     buf[l * SAMPLES_PER_STEP..(l + 1) * SAMPLES_PER_STEP].fill(s);
                 } else {
@@ -507,24 +539,30 @@ impl Block {
     fn reset_all(&mut self, cfg: &EnvConfig, obs: &mut [f32]) {
         for l in 0..self.len {
             self.reset_lane(l, cfg);
-            self.write_obs(l, cfg, &mut obs[l * OBS_DIM..(l + 1) * OBS_DIM]);
+            let s = self.true_state(l, cfg);
+            let (st, ct) = sin_cos(s.theta);
+            let (sp, cp) = sin_cos(s.phi);
+            write_obs(
+                &s,
+                [st, ct, sp, cp],
+                &mut obs[l * OBS_DIM..(l + 1) * OBS_DIM],
+            );
         }
     }
+}
 
-    fn write_obs(&self, l: usize, cfg: &EnvConfig, out: &mut [f32]) {
-        let s = self.true_state(l, cfg);
-        let (st, ct) = sin_cos(s.theta);
-        let (sp, cp) = sin_cos(s.phi);
-        out[0] = ct as f32;
-        out[1] = st as f32;
-        out[2] = (s.theta_dot / MAX_GIMBAL_SPEED) as f32;
-        out[3] = cp as f32;
-        out[4] = sp as f32;
-        out[5] = (s.phi_dot / MAX_GIMBAL_SPEED) as f32;
-        out[6] = (s.theta_ref / PI) as f32;
-        out[7] = (s.phi_ref / PI) as f32;
-        out[8] = (s.omega / MAX_DISK_SPEED) as f32;
-    }
+/// The 9-D observation of a state, given (sin θ, cos θ, sin φ, cos φ).
+#[inline(always)]
+fn write_obs(s: &TrueState, [st, ct, sp, cp]: [f64; 4], out: &mut [f32]) {
+    out[0] = ct as f32;
+    out[1] = st as f32;
+    out[2] = (s.theta_dot / MAX_GIMBAL_SPEED) as f32;
+    out[3] = cp as f32;
+    out[4] = sp as f32;
+    out[5] = (s.phi_dot / MAX_GIMBAL_SPEED) as f32;
+    out[6] = (s.theta_ref / PI) as f32;
+    out[7] = (s.phi_ref / PI) as f32;
+    out[8] = (s.omega / MAX_DISK_SPEED) as f32;
 }
 
 /// References at episode time t for an instance whose drawn (random-mode) references are given.
@@ -722,7 +760,7 @@ impl BatchEnv {
         let samples: &mut [TrueState] = if record { &mut self.samples } else { &mut [] };
         let work = |item: BlockJob<'_>, s: Option<&mut [TrueState]>| {
             let ((((((b, a), o), r), te), tr), f) = item;
-            b.step(&ctx, a, o, r, te, tr, f, s);
+            b.step_dispatch(&ctx, a, o, r, te, tr, f, s);
         };
         if self.single_thread || self.blocks.len() < 2 {
             let mut sample_iter = samples.chunks_mut(sample_chunk);
