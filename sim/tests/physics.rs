@@ -533,3 +533,63 @@ fn policy_input_carries_true_states() {
         .unwrap();
     assert!(a[0] > 0.0, "FL pushes θ towards a larger reference");
 }
+
+#[test]
+fn time_varying_disk_speed_is_integrated_as_a_function_of_time() {
+    // The varying-disk-fast scenario: ω(t) = 200 ± 50 RPM at 0.5 Hz, inertias ×1.25. Step the
+    // batched kernel through several control steps and compare with the scalar RK4 of the same
+    // time-dependent ODE, then check the recorded disk speed is the profile.
+    let scenario = Scenario::by_name("varying-disk-fast").unwrap();
+    let mut fl = FlController::default();
+    let traj = scenario.rollout(&mut fl, |_| {}).unwrap();
+    for (t, w) in traj.t.iter().zip(&traj.omega) {
+        let want = (200.0 + 50.0 * (2.0 * std::f64::consts::PI * 0.5 * t).sin()) * RPM;
+        assert!((w - want).abs() < 1e-12, "ω({t}) = {w}, want {want}");
+    }
+    let params = scenario.config.nominal_params();
+    let disk = DiskSpeed {
+        omega0: 200.0 * RPM,
+        amplitude: 50.0 * RPM,
+        frequency_hz: 0.5,
+    };
+    let mut x = State {
+        theta: traj.theta[0],
+        theta_dot: traj.theta_dot[0],
+        phi: traj.phi[0],
+        phi_dot: traj.phi_dot[0],
+    };
+    for k in 0..40 {
+        let sys = GyroOde {
+            params,
+            torques: Torques {
+                theta: K_THETA * traj.u_theta[4 * k + 1],
+                phi: K_PHI * traj.u_phi[4 * k + 1],
+            },
+            disk,
+        };
+        let mut v = dynamics::rk4(
+            &sys,
+            k as f64 * CONTROL_PERIOD,
+            &x.to_vector(),
+            CONTROL_PERIOD,
+            4,
+        );
+        v[1] = v[1].clamp(-MAX_GIMBAL_SPEED, MAX_GIMBAL_SPEED);
+        v[3] = v[3].clamp(-MAX_GIMBAL_SPEED, MAX_GIMBAL_SPEED);
+        x = State::from_vector(&v);
+        let j = 4 * (k + 1);
+        assert!(
+            (traj.theta[j] - x.theta).abs() < 1e-11,
+            "step {k}: {} vs {}",
+            traj.theta[j],
+            x.theta
+        );
+        assert!((traj.phi_dot[j] - x.phi_dot).abs() < 1e-10);
+    }
+    // With a constant disk instead, the trajectory differs: the variation is really applied.
+    let constant = Scenario::by_name("step").unwrap();
+    let plain = constant
+        .rollout(&mut fl, |c| c.inertia_scale = 1.25)
+        .unwrap();
+    assert!((plain.phi[200] - traj.phi[200]).abs() > 1e-6);
+}
