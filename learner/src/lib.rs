@@ -1,4 +1,43 @@
-//! Off-policy learning for the gyroscope (TRQAM, QAM, ParPI, TD3, SAC, BC, FQL).
+//! Off-policy learning for the gyroscope (TRQAM, QAM, ParPI, TD3, SAC, BC, FQL) — the foundations.
 //!
-//! Under construction: the crate currently holds no algorithm. Environments are reached only
-//! through the `gyro-sim` crate's batched environment.
+//! The math follows `spec/algorithms.md`; this crate holds no algorithm or training loop yet, only
+//! the pieces they are built from:
+//!
+//! | module | its one job |
+//! |---|---|
+//! | [`error`] | the error type; every failure says what was being done |
+//! | [`rng`] | seeded random tensors from the run's RNG ([`rng::RunRng`]) |
+//! | [`ops`] | elementwise ops candle lacks: exact fused GELU backward, stable softplus |
+//! | [`params`] | [`ParamStore`]: named, ordered candle `Var`s; save/restore, deep copies for targets |
+//! | [`nn`] | [`Mlp`] and ensembles: init, tracked/detached forward, hand-written input VJP, aggregation |
+//! | [`optim`] | [`Adam`] with exact state save/restore, global-norm clipping, Polyak updates |
+//! | [`transitions`] | the column layout of transitions and the autoreset rule for env steps |
+//! | [`replay`] | [`ReplayBuffer`]: ring buffer, seeded uniform minibatches, exact save/restore |
+//! | [`dataset`] | [`Dataset`]: the offline safetensors format, validated loading, atomic writes |
+//! | [`flow`] | [`FlowPolicy`]: velocity field, Euler ODE sampler, flow-matching loss L_BC |
+//!
+//! Conventions: tensors are row-major `[B, …]`; ensembles put members first, `[E, B, …]`.
+//! Parameters are F32 in training and F64 in gradient checks (everything is dtype-generic).
+//! Environments are reached only through the `gyro-sim` crate.
+
+pub mod dataset;
+pub mod error;
+pub mod flow;
+mod io;
+pub mod nn;
+pub mod ops;
+pub mod optim;
+pub mod params;
+pub mod replay;
+pub mod rng;
+pub mod transitions;
+
+pub use dataset::{Dataset, DatasetMeta, DATASET_FORMAT_VERSION};
+pub use error::{LearnerError, Result};
+pub use flow::{FlowActor, FlowConfig, FlowPolicy};
+pub use nn::{aggregate, Activation, Aggregate, Init, Mlp, MlpConfig, MlpWeights};
+pub use optim::{clip_grad_norm, grad_norm, polyak_update, Adam, AdamConfig, DEFAULT_TAU};
+pub use params::ParamStore;
+pub use replay::{Batch, ReplayBuffer, BYTES_PER_TRANSITION};
+pub use rng::RunRng;
+pub use transitions::{TransitionColumns, TransitionsRef};

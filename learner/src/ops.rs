@@ -1,0 +1,339 @@
+//! Elementwise operations that candle lacks or differentiates imprecisely/slowly: a fused GELU
+//! whose derivative is exact and one pass, and a numerically stable softplus.
+//!
+//! Why not `Tensor::gelu`: candle 0.11's backward of its tanh-GELU rounds the constants to six
+//! digits (so f64 gradient checks only agree to ≈ 1e-6) and takes about sixteen passes over the
+//! activations. [`gelu`] computes the same function (the tanh form, as `jax.nn.gelu` and candle
+//! use; in f32 with a rational tanh accurate to 6e-7, in f64 with libm's) with a one-pass
+//! derivative. The derivative op has no backward of its own: differentiating through it (a second
+//! derivative, e.g. with `CANDLE_GRAD_DO_NOT_DETACH=1`) is an explicit error, not a silently
+//! partial gradient. On devices other than the CPU, [`gelu`] falls back to candle's op.
+
+use candle_core::backend::BackendStorage;
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Tensor};
+
+use crate::error::{Context, Result};
+
+const SQRT_2_OVER_PI: f64 = 0.797_884_560_802_865_4;
+const GELU_A: f64 = 0.044_715;
+
+/// tanh in f32 by Eigen's rational approximation (`generic_fast_tanh_float`): |error| < 6e-7
+/// (≈ 4 ulp near ±1 after f32 rounding), branch-free, several times faster than libm's `tanhf`
+/// (which dominated the cost of a GELU layer).
+#[inline(always)]
+fn tanh_f32(x: f32) -> f32 {
+    const A: [f32; 7] = [
+        4.893_524_6e-3,
+        6.372_619_3e-4,
+        1.485_722_4e-5,
+        5.122_297e-8,
+        -8.604_672e-11,
+        2.000_188e-13,
+        -2.760_768_5e-16,
+    ];
+    const B: [f32; 4] = [4.893_525e-3, 2.268_434_6e-3, 1.185_347e-4, 1.198_258_4e-6];
+    let x = x.clamp(-7.905_311, 7.905_311);
+    let x2 = x * x;
+    let p = (((((A[6] * x2 + A[5]) * x2 + A[4]) * x2 + A[3]) * x2 + A[2]) * x2 + A[1]) * x2 + A[0];
+    let q = ((B[3] * x2 + B[2]) * x2 + B[1]) * x2 + B[0];
+    x * p / q
+}
+
+#[inline(always)]
+fn tanh_f64(x: f64) -> f64 {
+    x.tanh()
+}
+
+macro_rules! gelu_kernels {
+    ($fwd:ident, $deriv:ident, $t:ty, $tanh:ident) => {
+        #[inline(always)]
+        fn $fwd(x: $t) -> $t {
+            let c = SQRT_2_OVER_PI as $t;
+            let a = GELU_A as $t;
+            0.5 * x * (1.0 + $tanh(c * x * (1.0 + a * x * x)))
+        }
+        #[inline(always)]
+        fn $deriv(x: $t) -> $t {
+            let c = SQRT_2_OVER_PI as $t;
+            let a = GELU_A as $t;
+            let t = $tanh(c * x * (1.0 + a * x * x));
+            0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * c * (1.0 + 3.0 * a * x * x)
+        }
+    };
+}
+gelu_kernels!(gelu_f32, gelu_deriv_f32, f32, tanh_f32);
+gelu_kernels!(gelu_f64, gelu_deriv_f64, f64, tanh_f64);
+
+fn contiguous<'a, T>(data: &'a [T], layout: &Layout, op: &str) -> candle_core::Result<&'a [T]> {
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => candle_core::bail!("{op}: input must be contiguous"),
+    }
+}
+
+struct GeluOp;
+
+impl CustomOp1 for GeluOp {
+    fn name(&self) -> &'static str {
+        "gyro-gelu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let out = match s {
+            CpuStorage::F32(v) => CpuStorage::F32(
+                contiguous(v, l, self.name())?
+                    .iter()
+                    .map(|&x| gelu_f32(x))
+                    .collect(),
+            ),
+            CpuStorage::F64(v) => CpuStorage::F64(
+                contiguous(v, l, self.name())?
+                    .iter()
+                    .map(|&x| gelu_f64(x))
+                    .collect(),
+            ),
+            other => candle_core::bail!("gelu: unsupported dtype {:?}", other.dtype()),
+        };
+        Ok((out, l.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        arg: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(gelu_backward_raw(arg, grad_res)?))
+    }
+}
+
+/// `grad ⊙ gelu′(z)` in one pass; its backward is an error (see the module documentation).
+struct GeluBackwardOp;
+
+impl CustomOp2 for GeluBackwardOp {
+    fn name(&self) -> &'static str {
+        "gyro-gelu-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        if l1.shape() != l2.shape() {
+            candle_core::bail!(
+                "gelu backward: shapes {:?} and {:?} differ",
+                l1.shape(),
+                l2.shape()
+            );
+        }
+        let name = self.name();
+        let out = match (s1, s2) {
+            (CpuStorage::F32(z), CpuStorage::F32(g)) => CpuStorage::F32(
+                contiguous(z, l1, name)?
+                    .iter()
+                    .zip(contiguous(g, l2, name)?)
+                    .map(|(&z, &g)| g * gelu_deriv_f32(z))
+                    .collect(),
+            ),
+            (CpuStorage::F64(z), CpuStorage::F64(g)) => CpuStorage::F64(
+                contiguous(z, l1, name)?
+                    .iter()
+                    .zip(contiguous(g, l2, name)?)
+                    .map(|(&z, &g)| g * gelu_deriv_f64(z))
+                    .collect(),
+            ),
+            _ => candle_core::bail!(
+                "gelu backward: unsupported dtypes {:?}, {:?}",
+                s1.dtype(),
+                s2.dtype()
+            ),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _: &Tensor,
+        _: &Tensor,
+        _: &Tensor,
+        _: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        candle_core::bail!("second derivatives through the fused GELU are not supported (use Activation::Relu or candle's gelu)")
+    }
+}
+
+fn gelu_backward_raw(z: &Tensor, grad: &Tensor) -> candle_core::Result<Tensor> {
+    if !z.device().is_cpu() {
+        return candle_gelu_backward(z, grad);
+    }
+    z.contiguous()?
+        .apply_op2(&grad.contiguous()?, GeluBackwardOp)
+}
+
+/// The derivative with tensor ops, exact constants, for non-CPU devices.
+fn candle_gelu_backward(z: &Tensor, grad: &Tensor) -> candle_core::Result<Tensor> {
+    let z2 = z.sqr()?;
+    let t = ((z2.affine(GELU_A, 1.0)? * z)? * SQRT_2_OVER_PI)?.tanh()?;
+    let left = t.affine(0.5, 0.5)?;
+    let right = ((z * t.sqr()?.affine(-1.0, 1.0)?)? * z2.affine(3.0 * GELU_A, 1.0)?)?;
+    grad * (left + (right * (0.5 * SQRT_2_OVER_PI))?)?
+}
+
+/// GELU in its tanh form, 0.5·x·(1 + tanh(√(2/π)(x + 0.044715x³))), with an exact one-pass backward.
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    if !x.device().is_cpu() {
+        return x.gelu().ctx("gelu");
+    }
+    x.contiguous().and_then(|x| x.apply_op1(GeluOp)).ctx("gelu")
+}
+
+/// `grad ⊙ gelu′(z)`: the backward of [`gelu`] as a plain op, for hand-written reverse passes.
+pub fn gelu_backward(z: &Tensor, grad: &Tensor) -> Result<Tensor> {
+    gelu_backward_raw(z, grad).ctx("gelu backward")
+}
+
+/// `grad ⊙ 1[z > 0]`: the backward of ReLU (0 at the kink).
+pub fn relu_backward(z: &Tensor, grad: &Tensor) -> Result<Tensor> {
+    let mask = z
+        .gt(0.0)
+        .and_then(|m| m.to_dtype(grad.dtype()))
+        .ctx("relu backward mask")?;
+    grad.mul(&mask).ctx("relu backward")
+}
+
+/// softplus(x) = log(1 + eˣ), computed as max(x, 0) + log(1 + e^(−|x|)) so it neither overflows
+/// nor loses the linear tail (differentiable through candle's autograd).
+pub fn softplus(x: &Tensor) -> Result<Tensor> {
+    let tail = x
+        .abs()
+        .and_then(|a| a.neg())
+        .and_then(|a| a.exp())
+        .and_then(|e| e.affine(1.0, 1.0))
+        .and_then(|e| e.log())
+        .ctx("softplus tail")?;
+    x.relu().and_then(|r| r + tail).ctx("softplus")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device, Var};
+
+    fn xs64() -> Tensor {
+        let v: Vec<f64> = (-40..=40).map(|i| i as f64 * 0.15).collect();
+        Tensor::from_vec(v, 81, &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn fast_tanh_and_f32_gelu_are_accurate() {
+        let mut worst = 0.0f64;
+        for i in -200_000..=200_000 {
+            let x = i as f32 * 1e-4;
+            worst = worst.max((tanh_f32(x) as f64 - (x as f64).tanh()).abs());
+        }
+        assert!(worst < 6e-7, "tanh error {worst}");
+        assert_eq!(tanh_f32(1e30), tanh_f32(8.0));
+        assert!(tanh_f32(f32::NAN).is_nan());
+        let x = xs64().to_dtype(DType::F32).unwrap();
+        let ours: Vec<f32> = gelu(&x).unwrap().to_vec1().unwrap();
+        let exact: Vec<f64> = gelu(&xs64()).unwrap().to_vec1().unwrap();
+        for (a, b) in ours.iter().zip(&exact) {
+            assert!(
+                (*a as f64 - b).abs() < 2e-6 * b.abs().max(1.0),
+                "{a} vs {b}"
+            );
+        }
+        let theirs: Vec<f32> = x.gelu().unwrap().to_vec1().unwrap();
+        for (a, b) in ours.iter().zip(&theirs) {
+            assert!(
+                (a - b).abs() < 2e-6 * b.abs().max(1.0),
+                "ours {a}, candle {b}"
+            );
+        }
+    }
+
+    #[test]
+    fn gelu_gradient_matches_central_differences_in_f64() {
+        let x = xs64();
+        let v = Var::from_tensor(&x).unwrap();
+        let grads = gelu(v.as_tensor())
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let g: Vec<f64> = grads.get(v.as_tensor()).unwrap().to_vec1().unwrap();
+        let xv: Vec<f64> = x.to_vec1().unwrap();
+        let eps = 1e-6;
+        for (xi, gi) in xv.iter().zip(&g) {
+            let fd = (gelu_f64(xi + eps) - gelu_f64(xi - eps)) / (2.0 * eps);
+            assert!((fd - gi).abs() < 1e-8, "x = {xi}: fd {fd}, grad {gi}");
+        }
+        // the tensor-op fallback agrees with the fused kernel
+        let ones = x.ones_like().unwrap();
+        let fb: Vec<f64> = candle_gelu_backward(&x, &ones).unwrap().to_vec1().unwrap();
+        for (a, b) in fb.iter().zip(&g) {
+            assert!((a - b).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn second_derivative_through_gelu_is_an_error_not_a_wrong_number() {
+        let x = xs64();
+        let v = Var::from_tensor(&x).unwrap();
+        let ones = x.ones_like().unwrap();
+        // first order is fine and builds no graph when nothing is tracked
+        let plain = gelu_backward(&x, &ones).unwrap();
+        assert!(plain.backward().is_ok());
+        // differentiating the derivative is refused
+        let g = gelu_backward(v.as_tensor(), &ones).unwrap();
+        let e = g.sum_all().unwrap().backward().unwrap_err().to_string();
+        assert!(e.contains("second derivatives"), "{e}");
+    }
+
+    #[test]
+    fn softplus_is_stable_and_its_gradient_is_the_sigmoid() {
+        let x = Tensor::new(&[-80.0f64, -30.0, -1.0, 0.0, 2.0, 30.0, 80.0], &Device::Cpu).unwrap();
+        let v = Var::from_tensor(&x).unwrap();
+        let y = softplus(v.as_tensor()).unwrap();
+        let yv: Vec<f64> = y.to_vec1().unwrap();
+        let g: Vec<f64> = y
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap()
+            .get(v.as_tensor())
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        for ((xi, yi), gi) in x.to_vec1::<f64>().unwrap().iter().zip(&yv).zip(&g) {
+            let exact = xi.max(0.0) + (-xi.abs()).exp().ln_1p();
+            assert!(
+                (yi - exact).abs() <= 1e-12 * exact.max(1.0),
+                "softplus({xi}) = {yi}"
+            );
+            let sig = 1.0 / (1.0 + (-xi).exp());
+            assert!(
+                (gi - sig).abs() < 1e-12,
+                "softplus'({xi}) = {gi}, sigmoid {sig}"
+            );
+        }
+        let x32 = Tensor::new(&[-100.0f32, 100.0], &Device::Cpu).unwrap();
+        let y32: Vec<f32> = softplus(&x32).unwrap().to_vec1().unwrap();
+        assert!(y32.iter().all(|v| v.is_finite()));
+        assert_eq!(y32[1], 100.0);
+    }
+
+    #[test]
+    fn relu_backward_masks() {
+        let z = Tensor::new(&[-1.0f32, 0.0, 2.0], &Device::Cpu).unwrap();
+        let g = Tensor::new(&[5.0f32, 5.0, 5.0], &Device::Cpu).unwrap();
+        assert_eq!(
+            relu_backward(&z, &g).unwrap().to_vec1::<f32>().unwrap(),
+            vec![0.0, 0.0, 5.0]
+        );
+    }
+}
