@@ -14,6 +14,8 @@
 //! | [`transitions`] | the column layout of transitions and the autoreset rule for env steps |
 //! | [`replay`] | [`ReplayBuffer`]: ring buffer, seeded uniform minibatches, exact save/restore |
 //! | [`dataset`] | [`Dataset`]: the offline safetensors format, validated loading, atomic writes |
+//! | [`env`] | [`env::EnvSource`]: the trait every environment source (local or remote) implements |
+//! | [`datagen`] | the named offline datasets (`fl-expert`, `fl-noisy`, `random`, `mixed`) and their generator |
 //! | [`flow`] | [`FlowPolicy`]: velocity field, Euler ODE sampler, flow-matching loss L_BC |
 //!
 //! Conventions: tensors are row-major `[B, …]`; ensembles put members first, `[E, B, …]`.
@@ -21,6 +23,8 @@
 //! Environments are reached only through the `gyro-sim` crate.
 
 pub mod dataset;
+pub mod datagen;
+pub mod env;
 pub mod error;
 pub mod flow;
 mod io;

@@ -16,7 +16,7 @@ integrated three ways on the SAME initial conditions:
   b) solve_ivp RK45 rtol 1e-10, atol 1e-12 (accurate reference)
   c) fixed RK4, 4 substeps of 12.5 ms (sample after each substep), vectorized
 
-Extra (cheap, RK4 only, same starts): saturated actions, correct plant sign,
+Extra (same starts): RK45 rtol 1e-3 with saturated actions; RK4 with saturated actions, correct plant sign,
 Table 3 plant friction; and a bootstrap of the original "20 seeds drawn with
 replacement" sampling over the per-trial results of (a).
 
@@ -158,7 +158,9 @@ def compare(ang_x, ang_y, mae_x, mae_y):
     return {
         "final_diff_gt_pi": [int((d_final[:, j] > PI).sum()) for j in range(2)],
         "mae_diff_gt_0.05": [int((np.abs(mae_x[:, j] - mae_y[:, j]) > 0.05).sum()) for j in range(2)],
-        "mae_diff_max": [round(float(np.abs(mae_x[:, j] - mae_y[:, j]).max()), 4) for j in range(2)],
+        "mae_diff_max": [float("%.2e" % np.abs(mae_x[:, j] - mae_y[:, j]).max()) for j in range(2)],
+        "angle_diff_max_any_sample": [float("%.2e" % np.abs(ang_x[:, :, j] - ang_y[:, :, j]).max())
+                                      for j in range(2)],
     }
 
 
@@ -204,7 +206,10 @@ def main(argv=None):
     record("a_rk45_rtol1e-3", lambda: run_rk45(starts, plant, 1e-3, 1e-6))
     record("b_rk45_rtol1e-10", lambda: run_rk45(starts, plant, 1e-10, 1e-12))
     record("c_rk4_4sub", lambda: run_rk4(starts, plant))
-    # extras, RK4 only
+    # extras
+    record("a_rk45_rtol1e-3_saturated", lambda: run_rk45(starts, pe.Params(
+        friction=False, legacy_inertia_sign=True, clip_velocities=True, saturate_actions=True),
+        1e-3, 1e-6))
     record("rk4_saturated", lambda: run_rk4(starts, pe.Params(
         friction=False, legacy_inertia_sign=True, clip_velocities=True, saturate_actions=True)))
     record("rk4_correct_sign", lambda: run_rk4(starts, pe.Params(
@@ -224,6 +229,7 @@ def main(argv=None):
         seed_spread.append((s, round(m["th"]["mae"], 4), round(m["ph"]["mae"], 4)))
 
     boot = bootstrap20(maes["a_rk45_rtol1e-3"], args.trials, 4000, args.seed + 12345)
+    boot_sat = bootstrap20(maes["a_rk45_rtol1e-3_saturated"], args.trials, 4000, args.seed + 12345)
 
     print(f"FL closed loop, {args.trials} trials, start seed {args.seed}; plant: legacy sign, "
           f"frictionless, unsaturated, velocity clip (extras as named)\n")
@@ -236,15 +242,18 @@ def main(argv=None):
               f"{r['success_pct']:.1f} | {secs[name]} |")
     print(f"\n(a) vs (b): trials with final angles differing > π (θ, φ): {cmp_ab['final_diff_gt_pi']}; "
           f"per-trial MAE differing > 0.05 (θ, φ): {cmp_ab['mae_diff_gt_0.05']}; "
-          f"max per-trial MAE diff: {cmp_ab['mae_diff_max']}")
+          f"max per-trial MAE diff: {cmp_ab['mae_diff_max']}; "
+          f"max |angle diff| over all samples: {cmp_ab['angle_diff_max_any_sample']}")
     print(f"(c) vs (b): final > π: {cmp_cb['final_diff_gt_pi']}; MAE > 0.05: {cmp_cb['mae_diff_gt_0.05']}; "
-          f"max diff: {cmp_cb['mae_diff_max']}")
+          f"max MAE diff: {cmp_cb['mae_diff_max']}; max angle diff: {cmp_cb['angle_diff_max_any_sample']}")
     print(f"RK4 MAE (θ, φ) for start seeds {[s for s, _, _ in seed_spread]}: "
           f"{[(a, b) for _, a, b in seed_spread]}")
     print(f"20-seeds-with-replacement bootstrap of (a): {boot}")
+    print(f"same, of (a) saturated: {boot_sat}")
     print(json.dumps({"trials": args.trials, "seed": args.seed, "runs": runs, "seconds": secs,
                       "a_vs_b": cmp_ab, "c_vs_b": cmp_cb, "rk4_seed_spread": seed_spread,
-                      "bootstrap20_a": boot}))
+                      "bootstrap20_a": boot,
+                      "bootstrap20_a_saturated": boot_sat}))
     return 0
 
 
