@@ -43,7 +43,10 @@ impl DataSource {
             DataSource::Fl { noise } => format!("fl+noise(σ={noise})"),
             DataSource::Random => "random".to_string(),
             DataSource::Mixed { noise, fl_fraction } => {
-                format!("mixed({:.0} % fl+noise(σ={noise}), rest random)", 100.0 * fl_fraction)
+                format!(
+                    "mixed({:.0} % fl+noise(σ={noise}), rest random)",
+                    100.0 * fl_fraction
+                )
             }
         }
     }
@@ -105,12 +108,18 @@ impl DatasetSpec {
         );
         match self.source {
             DataSource::Fl { noise } | DataSource::Mixed { noise, .. } => {
-                ensure!(noise.is_finite() && noise >= 0.0, "noise must be ≥ 0, got {noise}");
+                ensure!(
+                    noise.is_finite() && noise >= 0.0,
+                    "noise must be ≥ 0, got {noise}"
+                );
             }
             DataSource::Random => {}
         }
         if let DataSource::Mixed { fl_fraction, .. } = self.source {
-            ensure!((0.0..=1.0).contains(&fl_fraction), "fl_fraction must be in [0, 1]");
+            ensure!(
+                (0.0..=1.0).contains(&fl_fraction),
+                "fl_fraction must be in [0, 1]"
+            );
         }
         self.env.validate().map_err(sim_error)
     }
@@ -122,7 +131,7 @@ pub fn generate(spec: &DatasetSpec, mut progress: impl FnMut(usize)) -> Result<D
     let n = spec.parallel.min(spec.episodes);
     let mut env = LocalEnv::new(spec.env.clone(), n, spec.seed, 1)?;
     // Noise and random actions come from their own stream, distinct from the instances' resets.
-    let mut rng = seeded(spec.seed ^ 0xDA7A_5E7_u64.rotate_left(17));
+    let mut rng = seeded(spec.seed ^ 0x0DA7_A5E7_u64.rotate_left(17));
     let mut fl = FlController::default();
     let fl_instances = match spec.source {
         DataSource::Fl { .. } => n,
@@ -144,8 +153,14 @@ pub fn generate(spec: &DatasetSpec, mut progress: impl FnMut(usize)) -> Result<D
         for _ in 0..steps {
             env.true_states(&mut states)?;
             if fl_instances > 0 {
-                fl.act(&PolicyInput { observations: &obs, states: &states }, &mut actions)
-                    .map_err(sim_error)?;
+                fl.act(
+                    &PolicyInput {
+                        observations: &obs,
+                        states: &states,
+                    },
+                    &mut actions,
+                )
+                .map_err(sim_error)?;
             }
             for (i, a) in actions.chunks_mut(ACT_DIM).enumerate() {
                 for v in a.iter_mut() {
@@ -159,10 +174,16 @@ pub fn generate(spec: &DatasetSpec, mut progress: impl FnMut(usize)) -> Result<D
             }
             let out = env.step(&actions)?;
             for i in 0..active {
-                columns.observations.extend_from_slice(&obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
-                columns.actions.extend_from_slice(&actions[i * ACT_DIM..(i + 1) * ACT_DIM]);
+                columns
+                    .observations
+                    .extend_from_slice(&obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
+                columns
+                    .actions
+                    .extend_from_slice(&actions[i * ACT_DIM..(i + 1) * ACT_DIM]);
                 columns.rewards.push(out.rewards[i]);
-                columns.next_observations.extend_from_slice(&out.observations[i * OBS_DIM..(i + 1) * OBS_DIM]);
+                columns
+                    .next_observations
+                    .extend_from_slice(&out.observations[i * OBS_DIM..(i + 1) * OBS_DIM]);
                 columns.terminals.push(out.terminated[i]);
                 columns.truncations.push(out.truncated[i]);
             }
@@ -174,7 +195,12 @@ pub fn generate(spec: &DatasetSpec, mut progress: impl FnMut(usize)) -> Result<D
         done += active;
         progress(done);
     }
-    let mut meta = DatasetMeta::new(spec.env.clone(), &spec.source.describe(), spec.seed, done as u64);
+    let mut meta = DatasetMeta::new(
+        spec.env.clone(),
+        &spec.source.describe(),
+        spec.seed,
+        done as u64,
+    );
     meta.extra.insert("preset".to_string(), spec.name.clone());
     Dataset::new(meta, columns)
 }
@@ -203,7 +229,10 @@ mod tests {
             assert!(c.terminals.iter().all(|&t| t == 0));
             // rows are step-major within a round of 4 instances: s′ of (step 0, instance 0) is s
             // of (step 1, instance 0), four rows later
-            assert_eq!(&c.next_observations[..OBS_DIM], &c.observations[4 * OBS_DIM..5 * OBS_DIM]);
+            assert_eq!(
+                &c.next_observations[..OBS_DIM],
+                &c.observations[4 * OBS_DIM..5 * OBS_DIM]
+            );
             assert_eq!(d.meta.episodes, 7);
         }
     }
@@ -214,10 +243,20 @@ mod tests {
             let d = generate(&small(name), |_| {}).unwrap();
             d.columns().rewards.iter().map(|&r| r as f64).sum::<f64>() / d.len() as f64
         };
-        let (expert, noisy, random) = (mean_reward("fl-expert"), mean_reward("fl-noisy"), mean_reward("random"));
-        assert!(expert > noisy && noisy > random, "{expert} {noisy} {random}");
+        let (expert, noisy, random) = (
+            mean_reward("fl-expert"),
+            mean_reward("fl-noisy"),
+            mean_reward("random"),
+        );
+        assert!(
+            expert > noisy && noisy > random,
+            "{expert} {noisy} {random}"
+        );
         // FL actions are deterministic: regenerating gives the same data.
-        assert_eq!(generate(&small("fl-noisy"), |_| {}).unwrap(), generate(&small("fl-noisy"), |_| {}).unwrap());
+        assert_eq!(
+            generate(&small("fl-noisy"), |_| {}).unwrap(),
+            generate(&small("fl-noisy"), |_| {}).unwrap()
+        );
     }
 
     #[test]

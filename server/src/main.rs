@@ -1,9 +1,11 @@
 //! `gyro-server`: the gyroscope simulation-and-training server and its headless commands.
 
 mod bench;
+mod dataset_cmd;
 mod envargs;
 mod plot;
 mod sim_commands;
+mod sim_service;
 mod up;
 
 use clap::{Parser, Subcommand};
@@ -28,6 +30,10 @@ enum Command {
     Rollout(sim_commands::RolloutArgs),
     /// Evaluate a controller with the evaluation protocol (200 seeded trials) and print the metrics.
     Eval(sim_commands::EvalArgs),
+    /// Generate an offline dataset (fl-expert, fl-noisy, random, mixed) as a safetensors file.
+    Dataset(dataset_cmd::DatasetArgs),
+    /// Serve the batched simulator over gRPC (gyro.sim.v1.Simulator, with health and reflection).
+    Sim(sim_service::SimArgs),
     /// Measure throughput.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -46,6 +52,8 @@ fn main() -> std::process::ExitCode {
         Command::Rollout(args) => sim_commands::rollout(args),
         Command::Eval(args) => sim_commands::eval(args),
         Command::Bench(cmd) => bench::run(cmd),
+        Command::Sim(args) => sim_service::run(args),
+        Command::Dataset(args) => dataset_cmd::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

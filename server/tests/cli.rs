@@ -176,8 +176,20 @@ fn up_says_what_it_runs_and_stops_when_asked() {
 #[test]
 fn dataset_writes_a_safetensors_file_readable_without_rust() {
     let path = std::env::temp_dir().join(format!("gyro-ds-{}.safetensors", std::process::id()));
-    let out = gyro(&["dataset", "--preset", "mixed", "--episodes", "6", "-o", path.to_str().unwrap()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = gyro(&[
+        "dataset",
+        "--preset",
+        "mixed",
+        "--episodes",
+        "6",
+        "-o",
+        path.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     // The safetensors layout: 8-byte little-endian header length, then a JSON header.
     let bytes = std::fs::read(&path).unwrap();
     let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
@@ -187,10 +199,22 @@ fn dataset_writes_a_safetensors_file_readable_without_rust() {
     assert_eq!(header["truncations"]["dtype"], "U8");
     let meta = &header["__metadata__"];
     assert_eq!(meta["episodes"], "6");
-    assert!(meta["generating_policy"].as_str().unwrap().starts_with("mixed"));
-    assert!(meta["env_config"].as_str().unwrap().contains("\"substeps\":4"));
+    assert!(meta["generating_policy"]
+        .as_str()
+        .unwrap()
+        .starts_with("mixed"));
+    assert!(meta["env_config"]
+        .as_str()
+        .unwrap()
+        .contains("\"substeps\":4"));
     std::fs::remove_file(&path).ok();
-    let bad = gyro(&["dataset", "--preset", "expert", "-o", path.to_str().unwrap()]);
+    let bad = gyro(&[
+        "dataset",
+        "--preset",
+        "expert",
+        "-o",
+        path.to_str().unwrap(),
+    ]);
     assert_eq!(bad.status.code(), Some(2));
     assert!(!path.exists(), "nothing written on error");
 }

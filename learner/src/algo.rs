@@ -1,0 +1,71 @@
+//! What every off-policy algorithm exposes to the shared training loop ([`crate::train`]).
+//!
+//! An algorithm owns its networks, targets, optimizers and scalar state (λ, KL EMA, step counts).
+//! The loop owns the environments, the replay buffer, the run's RNG, evaluation and telemetry, so
+//! none of that is written twice.
+
+use std::path::Path;
+
+use gyro_sim::{Policy, PolicyInput, SimError, ACT_DIM};
+
+use crate::error::Result;
+use crate::replay::Batch;
+use crate::rng::RunRng;
+
+/// One telemetry value: a `group/name` key (`train/critic_loss`, `trqam/lambda`, …) and its value.
+pub type Metric = (String, f64);
+
+/// An off-policy algorithm as the training loop drives it.
+pub trait Algorithm: Send {
+    /// Short name: `bc`, `qam`, `trqam`, `fql`, …
+    fn name(&self) -> &'static str;
+    /// One update on a minibatch; returns this update's telemetry.
+    fn update(&mut self, batch: &Batch, rng: &mut RunRng) -> Result<Vec<Metric>>;
+    /// Actions for N observations (N × 9, row-major) written to N × 2. `explore` adds the
+    /// algorithm's exploration noise; without it actions are deterministic given `rng`'s state.
+    fn act(
+        &mut self,
+        observations: &[f32],
+        actions: &mut [f32],
+        rng: &mut RunRng,
+        explore: bool,
+    ) -> Result<()>;
+    /// Writes everything needed to continue exactly (weights, targets, optimizer moments, scalar
+    /// state) into the directory `dir`, which exists and is empty.
+    fn save(&self, dir: &Path) -> Result<()>;
+    /// Restores what [`Algorithm::save`] wrote.
+    fn load(&mut self, dir: &Path) -> Result<()>;
+}
+
+/// An algorithm acting deterministically in the simulator (evaluation), with its own seeded RNG
+/// for the flow policies' x₀.
+pub struct AlgoPolicy<'a> {
+    pub algo: &'a mut dyn Algorithm,
+    pub rng: RunRng,
+    pub label: String,
+}
+
+impl Policy for AlgoPolicy<'_> {
+    fn name(&self) -> String {
+        self.label.clone()
+    }
+
+    fn act(
+        &mut self,
+        input: &PolicyInput<'_>,
+        actions: &mut [f32],
+    ) -> std::result::Result<(), SimError> {
+        if actions.len() != input.len() * ACT_DIM {
+            return Err(SimError::ActionShape {
+                expected: input.len() * ACT_DIM,
+                got: actions.len(),
+            });
+        }
+        self.algo
+            .act(input.observations, actions, &mut self.rng, false)
+            .map_err(|e| SimError::Policy {
+                policy: self.label.clone(),
+                message: e.to_string(),
+            })
+    }
+}

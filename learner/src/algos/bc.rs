@@ -1,0 +1,206 @@
+//! BC: a flow policy trained by flow matching only (spec §1) — the baseline every flow algorithm
+//! starts from, and the pretraining of QAM and TRQAM.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::algo::{Algorithm, Metric};
+use crate::error::{ensure, invalid, Context, Result};
+use crate::flow::{bc_loss_sampled, FlowConfig, FlowPolicy};
+use crate::optim::{clip_grad_norm, Adam, AdamConfig};
+use crate::params::ParamStore;
+use crate::replay::Batch;
+use crate::rng::{normal, RunRng};
+
+/// BC hyperparameters (spec §0–§1 defaults; 256×3 GELU velocity field, K = 10).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BcConfig {
+    pub flow: FlowConfig,
+    pub lr: f64,
+    /// Global-norm gradient clipping (0 disables it).
+    pub grad_clip: f64,
+}
+
+impl Default for BcConfig {
+    fn default() -> Self {
+        BcConfig {
+            flow: FlowConfig::default(),
+            lr: 3e-4,
+            grad_clip: 1.0,
+        }
+    }
+}
+
+impl BcConfig {
+    /// Applies one `key=value` setting (`lr`, `grad_clip`, `hidden` as `256x3`, `flow_steps`).
+    pub fn set(&mut self, key: &str, value: &str) -> Result<()> {
+        let num = |v: &str| {
+            v.parse::<f64>()
+                .map_err(|_| invalid(format!("{key}: `{v}` is not a number")))
+        };
+        match key {
+            "lr" => self.lr = num(value)?,
+            "grad_clip" => self.grad_clip = num(value)?,
+            "hidden" => self.flow.hidden = parse_hidden(value)?,
+            "flow_steps" => {
+                self.flow.steps = value
+                    .parse()
+                    .map_err(|_| invalid(format!("flow_steps: `{value}` is not a count")))?
+            }
+            other => {
+                return Err(invalid(format!(
+                    "unknown bc setting `{other}` (known: lr, grad_clip, hidden, flow_steps)"
+                )))
+            }
+        }
+        self.validate()
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        ensure!(
+            self.lr.is_finite() && self.lr > 0.0,
+            "lr must be > 0, got {}",
+            self.lr
+        );
+        ensure!(
+            self.grad_clip.is_finite() && self.grad_clip >= 0.0,
+            "grad_clip must be ≥ 0"
+        );
+        self.flow.validate()
+    }
+}
+
+/// `256x3` → [256, 256, 256]; `400,300` → [400, 300].
+pub fn parse_hidden(value: &str) -> Result<Vec<usize>> {
+    let bad = || {
+        invalid(format!(
+            "hidden: `{value}` is not WIDTHxDEPTH or a comma list of widths"
+        ))
+    };
+    let widths: Vec<usize> = if let Some((w, d)) = value.split_once('x') {
+        let w: usize = w.trim().parse().map_err(|_| bad())?;
+        let d: usize = d.trim().parse().map_err(|_| bad())?;
+        vec![w; d]
+    } else {
+        value
+            .split(',')
+            .map(|w| w.trim().parse().map_err(|_| bad()))
+            .collect::<Result<_>>()?
+    };
+    ensure!(
+        !widths.is_empty() && widths.iter().all(|&w| (1..=8192).contains(&w)) && widths.len() <= 16,
+        "hidden: widths must be 1..=8192, at most 16 layers, got {value}"
+    );
+    Ok(widths)
+}
+
+pub struct Bc {
+    config: BcConfig,
+    store: ParamStore,
+    policy: FlowPolicy,
+    adam: Adam,
+    updates: u64,
+}
+
+impl Bc {
+    pub fn new(config: BcConfig, rng: &mut RunRng) -> Result<Bc> {
+        config.validate()?;
+        let mut store = ParamStore::cpu_f32();
+        let policy = FlowPolicy::new(&mut store, "bc.v", &config.flow, rng)?;
+        let adam = Adam::new(
+            &store,
+            AdamConfig {
+                lr: config.lr,
+                ..AdamConfig::default()
+            },
+        )?;
+        Ok(Bc {
+            config,
+            store,
+            policy,
+            adam,
+            updates: 0,
+        })
+    }
+
+    pub fn policy(&self) -> &FlowPolicy {
+        &self.policy
+    }
+}
+
+impl Algorithm for Bc {
+    fn name(&self) -> &'static str {
+        "bc"
+    }
+
+    fn update(&mut self, batch: &Batch, rng: &mut RunRng) -> Result<Vec<Metric>> {
+        let loss = bc_loss_sampled(
+            &self.policy.net().weights(),
+            &batch.observations,
+            &batch.actions,
+            rng,
+        )?;
+        let mut grads = loss.backward().ctx("L_BC backward")?;
+        let norm = if self.config.grad_clip > 0.0 {
+            clip_grad_norm(&mut grads, &self.store, self.config.grad_clip)?
+        } else {
+            crate::optim::grad_norm(&grads, &self.store)?
+        };
+        self.adam.step(&grads)?;
+        self.updates += 1;
+        let loss = loss
+            .to_dtype(DType::F64)
+            .and_then(|l| l.to_scalar::<f64>())
+            .ctx("reading L_BC")?;
+        Ok(vec![
+            ("train/bc_loss".into(), loss),
+            ("train/grad_norm".into(), norm),
+        ])
+    }
+
+    fn act(
+        &mut self,
+        observations: &[f32],
+        actions: &mut [f32],
+        rng: &mut RunRng,
+        _explore: bool,
+    ) -> Result<()> {
+        let (od, ad) = (self.config.flow.obs_dim, self.config.flow.act_dim);
+        let n = observations.len() / od;
+        ensure!(
+            observations.len() == n * od && actions.len() == n * ad,
+            "{} observation values and {} action slots",
+            observations.len(),
+            actions.len()
+        );
+        let s = Tensor::from_slice(observations, (n, od), &Device::Cpu).ctx("observations")?;
+        let x0 = normal(rng, (n, ad), DType::F32, &Device::Cpu)?;
+        let a: Vec<f32> = self
+            .policy
+            .act(&s, &x0)?
+            .flatten_all()
+            .and_then(|a| a.to_vec1())
+            .ctx("actions")?;
+        actions.copy_from_slice(&a);
+        Ok(())
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        let meta = HashMap::from([("updates".to_string(), self.updates.to_string())]);
+        self.store.save(&dir.join("bc.safetensors"), meta)?;
+        self.adam.save(&dir.join("bc.adam.safetensors"))
+    }
+
+    fn load(&mut self, dir: &Path) -> Result<()> {
+        let meta = self.store.load(&dir.join("bc.safetensors"))?;
+        self.adam.load(&dir.join("bc.adam.safetensors"))?;
+        self.updates = meta
+            .get("updates")
+            .and_then(|u| u.parse().ok())
+            .ok_or_else(|| invalid("bc checkpoint has no update count"))?;
+        Ok(())
+    }
+}

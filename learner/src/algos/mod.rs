@@ -1,0 +1,3 @@
+//! The algorithms, one file each, read against their spec sections.
+
+pub mod bc;

@@ -1,0 +1,615 @@
+//! The training loop every algorithm shares: offline phase on a dataset, online phase with N
+//! parallel environments, periodic evaluation with the simulator's protocol, metric events and
+//! exact checkpoints.
+//!
+//! Step counter: the loop counts *updates* (`step` of every metric event); online, each batched
+//! environment step adds N environment steps (`perf/env_steps`). Evaluation runs on its own
+//! seeded instances (the protocol's default seed), never on the training environments.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::Device;
+use gyro_sim::eval::{evaluate, EvalOptions, EvalReport, DEFAULT_EVAL_SEED};
+use gyro_sim::{EnvConfig, ACT_DIM};
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::algo::{AlgoPolicy, Algorithm, Metric};
+use crate::dataset::Dataset;
+use crate::env::EnvSource;
+use crate::error::{ensure, invalid, LearnerError, Result};
+use crate::replay::ReplayBuffer;
+use crate::rng::{seeded, RunRng};
+
+/// What the loop does, in updates and environment steps.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Updates on the dataset alone.
+    pub offline_steps: u64,
+    /// Batched environment steps online (each adds `num_envs` transitions).
+    pub online_steps: u64,
+    pub batch_size: usize,
+    pub num_envs: usize,
+    /// Online: batched steps with uniform random actions before the policy acts (when no
+    /// offline phase preceded).
+    pub warmup_steps: u64,
+    /// Updates after each batched environment step.
+    pub updates_per_step: usize,
+    pub replay_capacity: usize,
+    /// Updates between evaluations (0: only the final one).
+    pub eval_every: u64,
+    pub eval_trials: usize,
+    pub final_eval_trials: usize,
+    /// Updates between checkpoints (0: only the final one).
+    pub checkpoint_every: u64,
+    /// Updates between aggregated training-metric events.
+    pub log_every: u64,
+    pub seed: u64,
+    pub env: EnvConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            offline_steps: 10_000,
+            online_steps: 0,
+            batch_size: 256,
+            num_envs: 8,
+            warmup_steps: 200,
+            updates_per_step: 1,
+            replay_capacity: 1_000_000,
+            eval_every: 2_000,
+            eval_trials: 50,
+            final_eval_trials: 200,
+            checkpoint_every: 5_000,
+            log_every: 100,
+            seed: 0,
+            env: EnvConfig::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    pub fn validate(&self) -> Result<()> {
+        ensure!(
+            self.offline_steps + self.online_steps > 0,
+            "nothing to do: offline and online steps are both 0"
+        );
+        ensure!(
+            (1..=65_536).contains(&self.batch_size),
+            "batch_size must be in 1..=65536"
+        );
+        ensure!(
+            (1..=65_536).contains(&self.num_envs),
+            "num_envs must be in 1..=65536"
+        );
+        ensure!(
+            (1..=1_000).contains(&self.updates_per_step),
+            "updates_per_step must be in 1..=1000"
+        );
+        ensure!(
+            (1..=100_000_000).contains(&self.replay_capacity),
+            "replay_capacity must be in 1..=1e8"
+        );
+        ensure!(
+            self.eval_trials >= 1 && self.final_eval_trials >= 1,
+            "evaluation needs ≥ 1 trial"
+        );
+        ensure!(self.log_every >= 1, "log_every must be ≥ 1");
+        self.env
+            .validate()
+            .map_err(|e| invalid(format!("env: {e}")))
+    }
+}
+
+/// One telemetry event, as stored in `metrics.jsonl` and streamed to watchers.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MetricEvent {
+    pub key: String,
+    pub value: f64,
+    /// Updates done when the value was measured.
+    pub step: u64,
+    /// Seconds since the run started.
+    pub time: f64,
+}
+
+/// Where metric events go (a JSONL file, the run store, a progress bar…).
+pub trait MetricSink {
+    fn record(&mut self, events: &[MetricEvent]) -> Result<()>;
+}
+
+/// Counters and RNG state that, with the algorithm and replay, make a checkpoint exact.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct LoopState {
+    updates: u64,
+    env_steps: u64,
+    online_batched_steps: u64,
+    rng: RunRng,
+    elapsed: f64,
+}
+
+/// Running means of training metrics between log events.
+#[derive(Default)]
+struct Window {
+    sums: Vec<(String, f64, u64)>,
+}
+
+impl Window {
+    fn add(&mut self, metrics: &[Metric]) {
+        for (k, v) in metrics {
+            match self.sums.iter_mut().find(|(n, _, _)| n == k) {
+                Some(slot) => {
+                    slot.1 += v;
+                    slot.2 += 1;
+                }
+                None => self.sums.push((k.clone(), *v, 1)),
+            }
+        }
+    }
+
+    fn drain(&mut self, step: u64, time: f64) -> Vec<MetricEvent> {
+        self.sums
+            .drain(..)
+            .map(|(key, s, n)| MetricEvent {
+                key,
+                value: s / n as f64,
+                step,
+                time,
+            })
+            .collect()
+    }
+}
+
+/// The loop's handles.
+pub struct Trainer<'a> {
+    pub config: TrainConfig,
+    pub algo: &'a mut dyn Algorithm,
+    pub sink: &'a mut dyn MetricSink,
+    /// Where checkpoints go (`DIR/step-N/`); `None` keeps none.
+    pub checkpoint_dir: Option<PathBuf>,
+    /// Called after every update with (updates done, total updates planned).
+    pub progress: &'a mut dyn FnMut(u64, u64),
+}
+
+/// Events of an evaluation report under `eval/…` keys.
+pub fn eval_events(report: &EvalReport, step: u64, time: f64) -> Vec<MetricEvent> {
+    let mut v = vec![
+        ("eval/success_rate", report.success_rate),
+        ("eval/theta_mae", report.theta.mae),
+        ("eval/phi_mae", report.phi.mae),
+        ("eval/theta_in_bounds", report.theta.in_bounds),
+        ("eval/phi_in_bounds", report.phi.in_bounds),
+    ];
+    if let Some(m) = report.theta.msse {
+        v.push(("eval/theta_msse", m));
+    }
+    if let Some(m) = report.phi.msse {
+        v.push(("eval/phi_msse", m));
+    }
+    v.into_iter()
+        .map(|(k, value)| MetricEvent {
+            key: k.to_string(),
+            value,
+            step,
+            time,
+        })
+        .collect()
+}
+
+impl Trainer<'_> {
+    /// Evaluates the current policy with `trials` protocol trials.
+    pub fn evaluate(&mut self, trials: usize) -> Result<EvalReport> {
+        let label = self.algo.name().to_string();
+        let mut policy = AlgoPolicy {
+            algo: &mut *self.algo,
+            rng: seeded(DEFAULT_EVAL_SEED ^ 0xE7A1),
+            label,
+        };
+        let options = EvalOptions {
+            env: self.config.env.clone(),
+            trials,
+            ..EvalOptions::default()
+        };
+        evaluate(&mut policy, &options).map_err(|e| invalid(format!("evaluation: {e}")))
+    }
+
+    /// Runs the whole schedule (resuming from `resume` if given) and returns the final evaluation.
+    pub fn run(
+        &mut self,
+        dataset: Option<&Dataset>,
+        env: Option<&mut dyn EnvSource>,
+        resume: Option<&Path>,
+    ) -> Result<EvalReport> {
+        self.config.validate()?;
+        let cfg = self.config.clone();
+        ensure!(
+            cfg.offline_steps == 0 || dataset.is_some(),
+            "offline steps need a dataset"
+        );
+        let mut replay = ReplayBuffer::new(cfg.replay_capacity)?;
+        let mut state = LoopState {
+            updates: 0,
+            env_steps: 0,
+            online_batched_steps: 0,
+            rng: seeded(cfg.seed),
+            elapsed: 0.0,
+        };
+        if let Some(dir) = resume {
+            self.algo.load(dir)?;
+            replay = ReplayBuffer::load(&dir.join("replay.safetensors"))?;
+            let text = std::fs::read_to_string(dir.join("loop.json")).map_err(|source| {
+                LearnerError::Io {
+                    path: dir.join("loop.json"),
+                    source,
+                }
+            })?;
+            state = serde_json::from_str(&text).map_err(|e| LearnerError::BadFile {
+                path: dir.join("loop.json"),
+                message: e.to_string(),
+            })?;
+        } else if let Some(d) = dataset {
+            replay.push_dataset(d)?;
+        }
+        let started = Instant::now() - std::time::Duration::from_secs_f64(state.elapsed);
+        let now = |s: &Instant| s.elapsed().as_secs_f64();
+        let total_updates = cfg.offline_steps + cfg.online_steps * cfg.updates_per_step as u64;
+        let mut window = Window::default();
+        let device = Device::Cpu;
+        let after_update = |this: &mut Self,
+                            state: &mut LoopState,
+                            replay: &ReplayBuffer,
+                            window: &mut Window|
+         -> Result<()> {
+            (this.progress)(state.updates, total_updates);
+            let t = now(&started);
+            if state.updates.is_multiple_of(cfg.log_every) {
+                let mut events = window.drain(state.updates, t);
+                events.push(MetricEvent {
+                    key: "replay/size".into(),
+                    value: replay.len() as f64,
+                    step: state.updates,
+                    time: t,
+                });
+                this.sink.record(&events)?;
+            }
+            if cfg.eval_every > 0
+                && state.updates.is_multiple_of(cfg.eval_every)
+                && state.updates < total_updates
+            {
+                let report = this.evaluate(cfg.eval_trials)?;
+                this.sink
+                    .record(&eval_events(&report, state.updates, now(&started)))?;
+            }
+            if cfg.checkpoint_every > 0
+                && state.updates.is_multiple_of(cfg.checkpoint_every)
+                && state.updates < total_updates
+            {
+                state.elapsed = now(&started);
+                this.checkpoint(state, replay)?;
+            }
+            Ok(())
+        };
+        // Offline phase.
+        while state.updates < cfg.offline_steps {
+            let batch = replay.sample(cfg.batch_size, &mut state.rng, &device)?;
+            let m = self.algo.update(&batch, &mut state.rng)?;
+            window.add(&m);
+            state.updates += 1;
+            after_update(self, &mut state, &replay, &mut window)?;
+        }
+        // Online phase.
+        if cfg.online_steps > 0 {
+            let env = env.ok_or_else(|| invalid("online steps need an environment source"))?;
+            ensure!(
+                env.len() == cfg.num_envs,
+                "environment source has {} instances, expected {}",
+                env.len(),
+                cfg.num_envs
+            );
+            let mut obs = env.reset()?.observations.clone();
+            let mut actions = vec![0.0f32; cfg.num_envs * ACT_DIM];
+            let mut returns = vec![0.0f64; cfg.num_envs];
+            let batched_started = Instant::now();
+            let steps_at_start = state.online_batched_steps;
+            while state.online_batched_steps < cfg.online_steps {
+                let warm = cfg.offline_steps == 0 && state.online_batched_steps < cfg.warmup_steps;
+                if warm {
+                    for a in actions.iter_mut() {
+                        *a = state.rng.random_range(-1.0f32..=1.0);
+                    }
+                } else {
+                    self.algo.act(&obs, &mut actions, &mut state.rng, true)?;
+                }
+                let out = env.step(&actions)?;
+                replay.push_env_step(&obs, &actions, out)?;
+                for (i, ret) in returns.iter_mut().enumerate() {
+                    if out.first[i] == 0 {
+                        *ret += out.rewards[i] as f64;
+                    }
+                    if out.truncated[i] == 1 {
+                        window.add(&[("train/episode_return".to_string(), *ret)]);
+                        *ret = 0.0;
+                    }
+                }
+                obs.copy_from_slice(&out.observations);
+                state.online_batched_steps += 1;
+                state.env_steps += cfg.num_envs as u64;
+                let secs = batched_started.elapsed().as_secs_f64();
+                if secs > 0.0 {
+                    let rate = (state.online_batched_steps - steps_at_start) as f64
+                        * cfg.num_envs as f64
+                        / secs;
+                    window.add(&[("perf/env_steps_per_s".to_string(), rate)]);
+                }
+                if replay.len() < cfg.batch_size {
+                    continue;
+                }
+                for _ in 0..cfg.updates_per_step {
+                    let batch = replay.sample(cfg.batch_size, &mut state.rng, &device)?;
+                    let m = self.algo.update(&batch, &mut state.rng)?;
+                    window.add(&m);
+                    state.updates += 1;
+                    after_update(self, &mut state, &replay, &mut window)?;
+                }
+            }
+        }
+        let t = now(&started);
+        let mut events = window.drain(state.updates, t);
+        events.push(MetricEvent {
+            key: "replay/size".into(),
+            value: replay.len() as f64,
+            step: state.updates,
+            time: t,
+        });
+        events.push(MetricEvent {
+            key: "perf/updates_per_s".into(),
+            value: state.updates as f64 / t.max(1e-9),
+            step: state.updates,
+            time: t,
+        });
+        self.sink.record(&events)?;
+        state.elapsed = t;
+        self.checkpoint(&state, &replay)?;
+        let report = self.evaluate(cfg.final_eval_trials)?;
+        self.sink
+            .record(&eval_events(&report, state.updates, now(&started)))?;
+        Ok(report)
+    }
+
+    /// Writes `DIR/step-N/` atomically: a temporary directory renamed into place when complete.
+    fn checkpoint(&mut self, state: &LoopState, replay: &ReplayBuffer) -> Result<()> {
+        let Some(root) = &self.checkpoint_dir else {
+            return Ok(());
+        };
+        let io = |path: &Path, source| LearnerError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let final_dir = root.join(format!("step-{:09}", state.updates));
+        let tmp = root.join(format!(".tmp-step-{:09}", state.updates));
+        if tmp.exists() {
+            std::fs::remove_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
+        }
+        std::fs::create_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
+        self.algo.save(&tmp)?;
+        replay.save(&tmp.join("replay.safetensors"))?;
+        let json = serde_json::to_string_pretty(state).map_err(|e| invalid(e.to_string()))?;
+        std::fs::write(tmp.join("loop.json"), json).map_err(|e| io(&tmp, e))?;
+        if final_dir.exists() {
+            std::fs::remove_dir_all(&final_dir).map_err(|e| io(&final_dir, e))?;
+        }
+        std::fs::rename(&tmp, &final_dir).map_err(|e| io(&final_dir, e))?;
+        Ok(())
+    }
+}
+
+/// The newest complete checkpoint under `dir` (`step-N/` directories; temporaries are ignored).
+pub fn latest_checkpoint(dir: &Path) -> Option<PathBuf> {
+    let mut steps: Vec<PathBuf> = std::fs::read_dir(dir)
+        .ok()?
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("step-"))
+        })
+        .collect();
+    steps.sort();
+    steps.pop()
+}
+
+/// A sink that appends JSON lines to a file.
+pub struct JsonlSink {
+    file: std::io::BufWriter<std::fs::File>,
+    path: PathBuf,
+    /// Every event recorded so far (for reports and plots at the end).
+    pub events: Vec<MetricEvent>,
+}
+
+impl JsonlSink {
+    pub fn create(path: &Path) -> Result<JsonlSink> {
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(|source| LearnerError::Io {
+                path: path.to_path_buf(),
+                source,
+            })?;
+        Ok(JsonlSink {
+            file: std::io::BufWriter::new(file),
+            path: path.to_path_buf(),
+            events: Vec::new(),
+        })
+    }
+}
+
+impl MetricSink for JsonlSink {
+    fn record(&mut self, events: &[MetricEvent]) -> Result<()> {
+        use std::io::Write;
+        for e in events {
+            let line = serde_json::to_string(e).map_err(|e| invalid(e.to_string()))?;
+            writeln!(self.file, "{line}").map_err(|source| LearnerError::Io {
+                path: self.path.clone(),
+                source,
+            })?;
+        }
+        self.file.flush().map_err(|source| LearnerError::Io {
+            path: self.path.clone(),
+            source,
+        })?;
+        self.events.extend_from_slice(events);
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::algos::bc::{Bc, BcConfig};
+    use crate::datagen;
+    use crate::env::LocalEnv;
+
+    struct Memory(Vec<MetricEvent>);
+    impl MetricSink for Memory {
+        fn record(&mut self, events: &[MetricEvent]) -> Result<()> {
+            self.0.extend_from_slice(events);
+            Ok(())
+        }
+    }
+
+    fn small_bc(seed: u64) -> Bc {
+        let mut cfg = BcConfig::default();
+        cfg.set("hidden", "32x2").unwrap();
+        Bc::new(cfg, &mut seeded(seed)).unwrap()
+    }
+
+    fn config() -> TrainConfig {
+        TrainConfig {
+            offline_steps: 40,
+            batch_size: 32,
+            eval_every: 0,
+            eval_trials: 4,
+            final_eval_trials: 4,
+            checkpoint_every: 20,
+            log_every: 10,
+            replay_capacity: 10_000,
+            ..TrainConfig::default()
+        }
+    }
+
+    fn losses(events: &[MetricEvent]) -> Vec<(u64, f64)> {
+        events
+            .iter()
+            .filter(|e| e.key == "train/bc_loss")
+            .map(|e| (e.step, e.value))
+            .collect()
+    }
+
+    #[test]
+    fn resume_from_a_checkpoint_continues_exactly() {
+        let dataset = datagen::generate(
+            &datagen::DatasetSpec {
+                episodes: 4,
+                parallel: 4,
+                ..datagen::preset("fl-noisy").unwrap()
+            },
+            |_| {},
+        )
+        .unwrap();
+        let dir = std::env::temp_dir().join(format!("gyro-train-{}", std::process::id()));
+        let (a_dir, b_dir) = (dir.join("a"), dir.join("b"));
+        std::fs::create_dir_all(&a_dir).unwrap();
+        std::fs::create_dir_all(&b_dir).unwrap();
+        let mut algo = small_bc(1);
+        let mut sink = Memory(vec![]);
+        let mut progress = |_: u64, _: u64| {};
+        let full = Trainer {
+            config: config(),
+            algo: &mut algo,
+            sink: &mut sink,
+            checkpoint_dir: Some(a_dir.clone()),
+            progress: &mut progress,
+        }
+        .run(Some(&dataset), None, None)
+        .unwrap();
+        let full_losses = losses(&sink.0);
+        assert_eq!(
+            full_losses.iter().map(|l| l.0).collect::<Vec<_>>(),
+            [10, 20, 30, 40]
+        );
+        // A fresh algorithm (different init seed) resumed from step 20 reproduces steps 30 and 40.
+        let mut resumed = small_bc(99);
+        let mut sink_b = Memory(vec![]);
+        let report = Trainer {
+            config: config(),
+            algo: &mut resumed,
+            sink: &mut sink_b,
+            checkpoint_dir: Some(b_dir.clone()),
+            progress: &mut progress,
+        }
+        .run(Some(&dataset), None, Some(&a_dir.join("step-000000020")))
+        .unwrap();
+        assert_eq!(losses(&sink_b.0), full_losses[2..].to_vec());
+        assert_eq!(report, full);
+        assert_eq!(
+            latest_checkpoint(&a_dir),
+            Some(a_dir.join("step-000000040"))
+        );
+        // A truncated checkpoint is an error, not a panic, and nothing is half-read.
+        let ckpt = a_dir.join("step-000000040");
+        let replay = ckpt.join("replay.safetensors");
+        let bytes = std::fs::read(&replay).unwrap();
+        std::fs::write(&replay, &bytes[..bytes.len() / 2]).unwrap();
+        let mut again = small_bc(3);
+        let err = Trainer {
+            config: config(),
+            algo: &mut again,
+            sink: &mut Memory(vec![]),
+            checkpoint_dir: None,
+            progress: &mut progress,
+        }
+        .run(Some(&dataset), None, Some(&ckpt))
+        .unwrap_err();
+        assert!(err.to_string().contains("replay"), "{err}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn online_phase_collects_transitions_and_logs_returns() {
+        let mut algo = small_bc(2);
+        let mut sink = Memory(vec![]);
+        let mut env = LocalEnv::new(EnvConfig::default(), 4, 5, 1).unwrap();
+        let mut progress = |_: u64, _: u64| {};
+        let cfg = TrainConfig {
+            offline_steps: 0,
+            online_steps: 120,
+            num_envs: 4,
+            warmup_steps: 20,
+            checkpoint_every: 0,
+            ..config()
+        };
+        Trainer {
+            config: cfg,
+            algo: &mut algo,
+            sink: &mut sink,
+            checkpoint_dir: None,
+            progress: &mut progress,
+        }
+        .run(None, Some(&mut env), None)
+        .unwrap();
+        // 120 batched steps × 4 envs, minus the 4 reset steps whose actions were ignored.
+        let size = sink
+            .0
+            .iter()
+            .filter(|e| e.key == "replay/size")
+            .map(|e| e.value)
+            .next_back()
+            .unwrap();
+        assert_eq!(size, (120 * 4 - 4) as f64);
+        assert!(sink.0.iter().any(|e| e.key == "train/episode_return"));
+        assert!(sink.0.iter().any(|e| e.key == "eval/success_rate"));
+    }
+}
