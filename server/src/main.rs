@@ -6,6 +6,7 @@ mod envargs;
 mod plot;
 mod sim_commands;
 mod sim_service;
+mod train_cmd;
 mod up;
 
 use clap::{Parser, Subcommand};
@@ -34,6 +35,8 @@ enum Command {
     Dataset(dataset_cmd::DatasetArgs),
     /// Serve the batched simulator over gRPC (gyro.sim.v1.Simulator, with health and reflection).
     Sim(sim_service::SimArgs),
+    /// Train a controller (offline on a dataset, then online in the simulator) into a run directory.
+    Train(train_cmd::TrainArgs),
     /// Measure throughput.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -54,6 +57,7 @@ fn main() -> std::process::ExitCode {
         Command::Bench(cmd) => bench::run(cmd),
         Command::Sim(args) => sim_service::run(args),
         Command::Dataset(args) => dataset_cmd::run(args),
+        Command::Train(args) => train_cmd::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -110,3 +110,39 @@ pub fn step_response(path: &std::path::Path, traj: &Trajectory, title: &str) -> 
     root.present().map_err(|e| anyhow!("{e}"))?;
     Ok(())
 }
+
+/// A learning curve: success rate against updates.
+pub fn learning_curve(
+    path: &std::path::Path,
+    points: &[(f64, f64)],
+    title: &str,
+) -> anyhow::Result<()> {
+    let root = SVGBackend::new(path, (800, 450)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    let x_end = points.iter().map(|p| p.0).fold(1.0, f64::max);
+    let err = |e: DrawingAreaErrorKind<_>| anyhow!("{e}");
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 20))
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0.0..x_end, 0.0..1.0)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc("updates")
+        .y_desc("success rate")
+        .draw()
+        .map_err(err)?;
+    chart
+        .draw_series(LineSeries::new(
+            points.iter().copied(),
+            BLUE.stroke_width(2),
+        ))
+        .map_err(err)?;
+    chart
+        .draw_series(points.iter().map(|p| Circle::new(*p, 3, BLUE.filled())))
+        .map_err(err)?;
+    root.present().map_err(|e| anyhow!("{e}"))?;
+    Ok(())
+}

@@ -218,3 +218,116 @@ fn dataset_writes_a_safetensors_file_readable_without_rust() {
     assert_eq!(bad.status.code(), Some(2));
     assert!(!path.exists(), "nothing written on error");
 }
+
+#[test]
+fn train_writes_a_complete_run_directory_and_rejects_bad_settings() {
+    let dir = std::env::temp_dir().join(format!("gyro-train-cli-{}", std::process::id()));
+    let ds = dir.join("tiny.safetensors");
+    std::fs::create_dir_all(&dir).unwrap();
+    assert!(gyro(&[
+        "dataset",
+        "--preset",
+        "fl-expert",
+        "--episodes",
+        "4",
+        "-o",
+        ds.to_str().unwrap()
+    ])
+    .status
+    .success());
+    let out_dir = dir.join("run");
+    let out = gyro(&[
+        "train",
+        "--algo",
+        "bc",
+        "--dataset",
+        ds.to_str().unwrap(),
+        "--offline-steps",
+        "30",
+        "--out",
+        out_dir.to_str().unwrap(),
+        "--set",
+        "hidden=16x2",
+        "batch_size=16",
+        "eval_every=10",
+        "eval_trials=2",
+        "final_eval_trials=3",
+        "checkpoint_every=10",
+        "log_every=10",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for f in [
+        "metrics.jsonl",
+        "report.json",
+        "report.md",
+        "run.json",
+        "learning_curve.svg",
+        "step_response.svg",
+    ] {
+        assert!(out_dir.join(f).exists(), "{f} missing");
+    }
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["trials"], 3);
+    let metrics = std::fs::read_to_string(out_dir.join("metrics.jsonl")).unwrap();
+    for line in metrics.lines() {
+        let e: serde_json::Value = serde_json::from_str(line).unwrap();
+        assert!(
+            e["key"].is_string()
+                && e["value"].is_number()
+                && e["step"].is_u64()
+                && e["time"].is_number()
+        );
+    }
+    assert!(metrics.contains("\"eval/success_rate\""));
+    assert!(out_dir
+        .join("checkpoints/step-000000030/loop.json")
+        .exists());
+    for bad in [
+        vec!["train", "--algo", "ppo", "--dataset", "fl-expert"],
+        vec![
+            "train",
+            "--algo",
+            "bc",
+            "--dataset",
+            "fl-expert",
+            "--set",
+            "lr=fast",
+        ],
+        vec![
+            "train",
+            "--algo",
+            "bc",
+            "--dataset",
+            "fl-expert",
+            "--set",
+            "colour=blue",
+        ],
+        vec![
+            "train",
+            "--algo",
+            "bc",
+            "--dataset",
+            "/nonexistent.safetensors",
+        ],
+        vec![
+            "train",
+            "--algo",
+            "bc",
+            "--dataset",
+            ds.to_str().unwrap(),
+            "--set",
+            "batch_size",
+        ],
+    ] {
+        let out = gyro(&bad);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{bad:?}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{stderr}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

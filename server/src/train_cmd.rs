@@ -1,0 +1,239 @@
+//! `train`: one training run on this machine, written to a run directory.
+//!
+//! `DIR/metrics.jsonl` (one event per line: key, value, step, time), `DIR/checkpoints/step-N/`,
+//! `DIR/run.json` (the algorithm and every setting, so `eval --checkpoint DIR` can rebuild it),
+//! `DIR/report.json` (the `eval --json` schema), `DIR/report.md` (the spec §9 table) and plots
+//! (`learning_curve.svg`, `step_response.svg`).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context};
+use clap::Args;
+use gyro_learner::algo::{AlgoPolicy, Algorithm};
+use gyro_learner::algos::bc::{Bc, BcConfig};
+use gyro_learner::datagen;
+use gyro_learner::env::LocalEnv;
+use gyro_learner::rng::seeded;
+use gyro_learner::train::{latest_checkpoint, JsonlSink, TrainConfig, Trainer};
+use gyro_learner::Dataset;
+use gyro_sim::Scenario;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+
+/// Algorithms `train` can run in this version.
+pub const ALGORITHMS: &str = "bc";
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Algorithm: bc (QAM, TRQAM, FQL, SAC, TD3 and ParPI are not available in this version).
+    #[arg(long)]
+    pub algo: String,
+    /// Offline data: a preset name (fl-expert, fl-noisy, random, mixed; generated on the fly with
+    /// 1000 episodes) or a dataset file written by `gyro-server dataset`.
+    #[arg(long)]
+    pub dataset: Option<String>,
+    /// Updates on the dataset before any online step.
+    #[arg(long, default_value_t = 10_000)]
+    pub offline_steps: u64,
+    /// Batched environment steps online after the offline phase.
+    #[arg(long, default_value_t = 0)]
+    pub online_steps: u64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Run directory (created; an existing run there is resumed from its latest checkpoint).
+    #[arg(long, default_value = "runs/train")]
+    pub out: PathBuf,
+    /// Settings as key=value: loop keys (batch_size, num_envs, warmup_steps, updates_per_step,
+    /// replay_capacity, eval_every, eval_trials, final_eval_trials, checkpoint_every, log_every)
+    /// and the algorithm's keys (bc: lr, grad_clip, hidden, flow_steps).
+    #[arg(long = "set", value_name = "KEY=VALUE", num_args = 1..)]
+    pub settings: Vec<String>,
+}
+
+/// What `run.json` records.
+#[derive(Serialize, Deserialize)]
+pub struct RunFile {
+    pub algo: String,
+    pub algo_config: serde_json::Value,
+    pub train: TrainConfig,
+    pub dataset: Option<String>,
+}
+
+fn parse_settings(settings: &[String]) -> anyhow::Result<Vec<(String, String)>> {
+    settings
+        .iter()
+        .map(|s| {
+            s.split_once('=')
+                .map(|(k, v)| (k.trim().to_string(), v.trim().to_string()))
+                .with_context(|| format!("setting `{s}` is not KEY=VALUE"))
+        })
+        .collect()
+}
+
+fn set_loop(cfg: &mut TrainConfig, key: &str, value: &str) -> anyhow::Result<bool> {
+    let n = || {
+        value
+            .parse::<u64>()
+            .with_context(|| format!("{key}: `{value}` is not a count"))
+    };
+    match key {
+        "batch_size" => cfg.batch_size = n()? as usize,
+        "num_envs" => cfg.num_envs = n()? as usize,
+        "warmup_steps" => cfg.warmup_steps = n()?,
+        "updates_per_step" => cfg.updates_per_step = n()? as usize,
+        "replay_capacity" => cfg.replay_capacity = n()? as usize,
+        "eval_every" => cfg.eval_every = n()?,
+        "eval_trials" => cfg.eval_trials = n()? as usize,
+        "final_eval_trials" => cfg.final_eval_trials = n()? as usize,
+        "checkpoint_every" => cfg.checkpoint_every = n()?,
+        "log_every" => cfg.log_every = n()?,
+        _ => return Ok(false),
+    }
+    Ok(true)
+}
+
+/// Builds the algorithm named `name` with `settings` applied.
+pub fn build_algorithm(
+    name: &str,
+    settings: &[(String, String)],
+    seed: u64,
+) -> anyhow::Result<(Box<dyn Algorithm>, serde_json::Value)> {
+    let mut rng = seeded(seed ^ 0xA160_0000);
+    match name {
+        "bc" => {
+            let mut cfg = BcConfig::default();
+            for (k, v) in settings {
+                cfg.set(k, v)?;
+            }
+            let json = serde_json::to_value(&cfg)?;
+            Ok((Box::new(Bc::new(cfg, &mut rng)?), json))
+        }
+        other => bail!("unknown or unavailable algorithm `{other}` (available: {ALGORITHMS})"),
+    }
+}
+
+fn load_dataset(spec: &str, seed: u64) -> anyhow::Result<Dataset> {
+    if datagen::PRESETS.contains(&spec) {
+        let mut preset = datagen::preset(spec)?;
+        preset.seed = seed;
+        return Ok(datagen::generate(&preset, |_| {})?);
+    }
+    let path = Path::new(spec);
+    if !path.exists() {
+        bail!(
+            "dataset `{spec}` is neither a preset ({}) nor an existing file",
+            datagen::PRESETS.join(", ")
+        );
+    }
+    Ok(Dataset::load(path)?)
+}
+
+pub fn run(args: TrainArgs) -> anyhow::Result<()> {
+    let settings = parse_settings(&args.settings)?;
+    let mut train = TrainConfig {
+        offline_steps: args.offline_steps,
+        online_steps: args.online_steps,
+        seed: args.seed,
+        ..TrainConfig::default()
+    };
+    let mut algo_settings = vec![];
+    for (k, v) in &settings {
+        if !set_loop(&mut train, k, v)? {
+            algo_settings.push((k.clone(), v.clone()));
+        }
+    }
+    let (mut algo, algo_config) = build_algorithm(&args.algo, &algo_settings, args.seed)?;
+    train.validate()?;
+    let dataset = match &args.dataset {
+        Some(d) => Some(load_dataset(d, args.seed)?),
+        None if train.offline_steps > 0 => {
+            bail!("--offline-steps needs --dataset (or pass --offline-steps 0)")
+        }
+        None => None,
+    };
+    if let Some(d) = &dataset {
+        train.env = d.meta.env_config.clone();
+    }
+    std::fs::create_dir_all(args.out.join("checkpoints"))
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let run_file = RunFile {
+        algo: args.algo.clone(),
+        algo_config,
+        train: train.clone(),
+        dataset: args.dataset.clone(),
+    };
+    std::fs::write(
+        args.out.join("run.json"),
+        serde_json::to_string_pretty(&run_file)?,
+    )?;
+    let resume = latest_checkpoint(&args.out.join("checkpoints"));
+    let mut sink = JsonlSink::create(&args.out.join("metrics.jsonl"))?;
+    let bar =
+        ProgressBar::new(train.offline_steps + train.online_steps * train.updates_per_step as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} updates ({eta}) {msg}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_prefix(args.algo.clone());
+    let mut env = if train.online_steps > 0 {
+        Some(LocalEnv::new(
+            train.env.clone(),
+            train.num_envs,
+            train.seed,
+            1,
+        )?)
+    } else {
+        None
+    };
+    let progress_bar = bar.clone();
+    let mut progress = move |done: u64, _total: u64| progress_bar.set_position(done);
+    let report = {
+        let mut trainer = Trainer {
+            config: train.clone(),
+            algo: algo.as_mut(),
+            sink: &mut sink,
+            checkpoint_dir: Some(args.out.join("checkpoints")),
+            progress: &mut progress,
+        };
+        let env_ref: Option<&mut dyn gyro_learner::env::EnvSource> = env
+            .as_mut()
+            .map(|e| e as &mut dyn gyro_learner::env::EnvSource);
+        trainer.run(dataset.as_ref(), env_ref, resume.as_deref())?
+    };
+    bar.finish_and_clear();
+    std::fs::write(
+        args.out.join("report.json"),
+        serde_json::to_string_pretty(&report)?,
+    )?;
+    let title = format!(
+        "{} · seed {} · {} offline + {} online steps",
+        args.algo, args.seed, args.offline_steps, args.online_steps
+    );
+    std::fs::write(args.out.join("report.md"), report.to_table(&title))?;
+    let curve: Vec<(f64, f64)> = sink
+        .events
+        .iter()
+        .filter(|e| e.key == "eval/success_rate")
+        .map(|e| (e.step as f64, e.value))
+        .collect();
+    crate::plot::learning_curve(
+        &args.out.join("learning_curve.svg"),
+        &curve,
+        &format!("{} success rate", args.algo),
+    )?;
+    let mut policy = AlgoPolicy {
+        algo: algo.as_mut(),
+        rng: seeded(1),
+        label: args.algo.clone(),
+    };
+    let traj = Scenario::by_name("step")?.rollout(&mut policy, |_| {})?;
+    crate::plot::step_response(
+        &args.out.join("step_response.svg"),
+        &traj,
+        &format!("step — {}", args.algo),
+    )?;
+    print!("{}", report.to_table(&title));
+    println!("run directory: {}", args.out.display());
+    Ok(())
+}
