@@ -64,8 +64,11 @@ pub fn rollout(args: RolloutArgs) -> anyhow::Result<()> {
 #[derive(Args, Debug)]
 pub struct EvalArgs {
     /// Controller: fl (feedback linearization on the nominal model).
-    #[arg(long, default_value = "fl")]
+    #[arg(long, default_value = "fl", conflicts_with = "checkpoint")]
     pub policy: String,
+    /// Evaluate the trained policy of a run directory (written by `gyro-server train`) instead.
+    #[arg(long, value_name = "DIR")]
+    pub checkpoint: Option<std::path::PathBuf>,
     /// Number of trials, each from its own seeded initial condition.
     #[arg(long, default_value_t = DEFAULT_TRIALS)]
     pub trials: usize,
@@ -87,7 +90,29 @@ pub struct EvalArgs {
 
 pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let env = args.env.apply(EnvConfig::default())?;
-    let mut policy = policy_by_name(&args.policy)?;
+    let mut trained_algo: Box<dyn gyro_learner::algo::Algorithm>;
+    let loaded = args
+        .checkpoint
+        .as_deref()
+        .map(crate::train_cmd::load_trained)
+        .transpose()?;
+    let mut trained;
+    let mut fl;
+    let policy: &mut dyn Policy = match loaded {
+        Some((algo, run, checkpoint)) => {
+            trained_algo = algo;
+            trained = gyro_learner::algo::AlgoPolicy {
+                algo: trained_algo.as_mut(),
+                rng: gyro_learner::rng::seeded(args.seed ^ 0xE7A1),
+                label: format!("{} ({})", run.algo, checkpoint.display()),
+            };
+            &mut trained
+        }
+        None => {
+            fl = policy_by_name(&args.policy)?;
+            fl.as_mut()
+        }
+    };
     let options = EvalOptions {
         env,
         trials: args.trials,
@@ -95,7 +120,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         bound: args.bound,
         threads: args.threads,
     };
-    let report = evaluate(policy.as_mut(), &options)?;
+    let report = evaluate(policy, &options)?;
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {

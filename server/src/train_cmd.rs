@@ -112,6 +112,25 @@ pub fn build_algorithm(
     }
 }
 
+/// Rebuilds the algorithm a run directory describes and loads its latest checkpoint.
+pub fn load_trained(dir: &Path) -> anyhow::Result<(Box<dyn Algorithm>, RunFile, PathBuf)> {
+    let run_path = dir.join("run.json");
+    let text = std::fs::read_to_string(&run_path)
+        .with_context(|| format!("{} is not a run directory (no run.json)", dir.display()))?;
+    let run: RunFile = serde_json::from_str(&text)
+        .with_context(|| format!("cannot parse {}", run_path.display()))?;
+    let mut rng = seeded(0);
+    let mut algo: Box<dyn Algorithm> = match run.algo.as_str() {
+        "bc" => Box::new(Bc::new(serde_json::from_value(run.algo_config.clone())?, &mut rng)?),
+        other => bail!("run.json names algorithm `{other}`, which this version cannot load (available: {ALGORITHMS})"),
+    };
+    let checkpoint = latest_checkpoint(&dir.join("checkpoints"))
+        .with_context(|| format!("{} has no checkpoint", dir.display()))?;
+    algo.load(&checkpoint)
+        .with_context(|| format!("cannot load {}", checkpoint.display()))?;
+    Ok((algo, run, checkpoint))
+}
+
 fn load_dataset(spec: &str, seed: u64) -> anyhow::Result<Dataset> {
     if datagen::PRESETS.contains(&spec) {
         let mut preset = datagen::preset(spec)?;
