@@ -13,6 +13,32 @@ use serde::Serialize;
 pub enum BenchCommand {
     /// Environment steps per second of the batched simulator (random actions, autoreset on).
     Sim(SimBenchArgs),
+    /// Updates per second of an algorithm on synthetic batches (after a warm-up).
+    Learner(LearnerBenchArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct LearnerBenchArgs {
+    /// Algorithm (as for `train --algo`).
+    #[arg(long, default_value = "bc")]
+    pub algo: String,
+    /// Hidden widths of every network: WIDTHxDEPTH (256x3) or a comma list.
+    #[arg(long, default_value = "256x3")]
+    pub hidden: String,
+    /// Critic ensemble size (algorithms with critics).
+    #[arg(long)]
+    pub critics: Option<usize>,
+    /// Minibatch size.
+    #[arg(long, default_value_t = 256)]
+    pub batch: usize,
+    /// Seconds of measurement after the warm-up.
+    #[arg(long, default_value_t = 5.0)]
+    pub seconds: f64,
+    /// Further algorithm settings, key=value.
+    #[arg(long = "set", value_name = "KEY=VALUE", num_args = 1..)]
+    pub settings: Vec<String>,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -63,6 +89,7 @@ struct SimBenchReport {
 pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Sim(args) => sim(args),
+        BenchCommand::Learner(args) => learner(args),
     }
 }
 
@@ -160,6 +187,159 @@ fn sim(args: SimBenchArgs) -> anyhow::Result<()> {
                 "{:.1} MiB",
                 b as f64 / 1048576.0
             ))
+        );
+    }
+    Ok(())
+}
+
+#[derive(Serialize)]
+struct LearnerBenchReport {
+    algo: String,
+    hidden: String,
+    critics: Option<usize>,
+    batch: usize,
+    updates: u64,
+    seconds: f64,
+    updates_per_s: f64,
+    ms_per_update: f64,
+    /// Floating-point operations of one update by the row-forward count of spec §8 (None where
+    /// the algorithm has no formula here).
+    gflop_per_update: Option<f64>,
+    gflop_per_s: Option<f64>,
+    threads: String,
+}
+
+/// Multiply-adds of one MLP row forward, ×2 flops.
+fn mlp_flops(widths: &[usize]) -> f64 {
+    widths.windows(2).map(|w| 2.0 * (w[0] * w[1]) as f64).sum()
+}
+
+/// Spec §8's row-forward count of one update (forward = F, parameter backward = 2F, VJP = F).
+fn update_gflop(
+    algo: &str,
+    hidden: &[usize],
+    critics: usize,
+    batch: usize,
+    flow_steps: usize,
+) -> Option<f64> {
+    let (obs, act) = (gyro_sim::OBS_DIM, gyro_sim::ACT_DIM);
+    let widths = |input: usize, out: usize| {
+        let mut w = vec![input];
+        w.extend_from_slice(hidden);
+        w.push(out);
+        w
+    };
+    let fv = mlp_flops(&widths(obs + act + 1, act));
+    let fq = mlp_flops(&widths(obs + act, 1));
+    let (b, k, e) = (batch as f64, flow_steps as f64, critics as f64);
+    let rows_v_times_f = match algo {
+        "bc" => 3.0 * b * fv,
+        "qam" | "trqam" => {
+            // next-action ODE K·B; BC fit 3B; rollout (K−1)·B + B; adjoint VJPs 2K·B;
+            // AM loss v_θ with parameter gradients 3K·B and v_0 forward K·B
+            (k * b + 3.0 * b + (k - 1.0) * b + b + 2.0 * k * b + 3.0 * k * b + k * b) * fv
+                // target critic E·B, critic fit 3E·B, terminal ∇_a Q̄ 2E·B
+                + (e * b + 3.0 * e * b + 2.0 * e * b) * fq
+        }
+        _ => return None,
+    };
+    Some(rows_v_times_f / 1e9)
+}
+
+fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
+    use gyro_learner::replay::Batch;
+    use rand::Rng;
+    if !(args.seconds.is_finite() && args.seconds > 0.0 && args.seconds <= 3600.0) {
+        anyhow::bail!("--seconds must be in (0, 3600], got {}", args.seconds);
+    }
+    if args.batch == 0 || args.batch > 65_536 {
+        anyhow::bail!("--batch must be in 1..=65536, got {}", args.batch);
+    }
+    let hidden = gyro_learner::algos::bc::parse_hidden(&args.hidden)?;
+    let mut settings: Vec<(String, String)> = vec![("hidden".into(), args.hidden.clone())];
+    if args.algo != "bc" {
+        settings.push(("critic_hidden".into(), args.hidden.clone()));
+    }
+    if let Some(e) = args.critics {
+        settings.push(("critics".into(), e.to_string()));
+    }
+    for s in &args.settings {
+        let (k, v) = s
+            .split_once('=')
+            .with_context(|| format!("setting `{s}` is not KEY=VALUE"))?;
+        settings.push((k.to_string(), v.to_string()));
+    }
+    let flow_steps = settings
+        .iter()
+        .rev()
+        .find(|(k, _)| k == "flow_steps")
+        .map_or(Ok(10), |(_, v)| v.parse::<usize>())
+        .context("flow_steps")?;
+    let (mut algo, _) = crate::train_cmd::build_algorithm(&args.algo, &settings, 0)?;
+    let mut rng = gyro_learner::rng::seeded(7);
+    let dev = candle_core::Device::Cpu;
+    let b = args.batch;
+    let mut column = |width: usize, lo: f32, hi: f32| -> anyhow::Result<candle_core::Tensor> {
+        let v: Vec<f32> = (0..b * width).map(|_| rng.random_range(lo..=hi)).collect();
+        Ok(candle_core::Tensor::from_vec(v, (b, width), &dev)?)
+    };
+    let batch = Batch {
+        observations: column(gyro_sim::OBS_DIM, -1.0, 1.0)?,
+        actions: column(gyro_sim::ACT_DIM, -1.0, 1.0)?,
+        rewards: column(1, -2.0, 0.0)?.flatten_all()?,
+        next_observations: column(gyro_sim::OBS_DIM, -1.0, 1.0)?,
+        terminals: candle_core::Tensor::zeros(b, candle_core::DType::F32, &dev)?,
+        truncations: candle_core::Tensor::zeros(b, candle_core::DType::F32, &dev)?,
+    };
+    let mut rng = gyro_learner::rng::seeded(8);
+    for _ in 0..3 {
+        algo.update(&batch, &mut rng)?;
+    }
+    let bar = ProgressBar::new_spinner().with_message(format!("timing {} updates", args.algo));
+    let start = Instant::now();
+    let mut updates = 0u64;
+    while start.elapsed().as_secs_f64() < args.seconds {
+        algo.update(&batch, &mut rng)?;
+        updates += 1;
+        bar.tick();
+    }
+    bar.finish_and_clear();
+    let seconds = start.elapsed().as_secs_f64();
+    let critics = if args.algo == "bc" {
+        None
+    } else {
+        Some(args.critics.unwrap_or(2))
+    };
+    let gflop = update_gflop(&args.algo, &hidden, critics.unwrap_or(0), b, flow_steps);
+    let ups = updates as f64 / seconds;
+    let report = LearnerBenchReport {
+        algo: args.algo.clone(),
+        hidden: args.hidden.clone(),
+        critics,
+        batch: b,
+        updates,
+        seconds,
+        updates_per_s: ups,
+        ms_per_update: 1e3 / ups,
+        gflop_per_update: gflop,
+        gflop_per_s: gflop.map(|g| g * ups),
+        threads: std::env::var("CANDLE_NUM_THREADS").unwrap_or_else(|_| "default".into()),
+    };
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!(
+            "{} · hidden {} · critics {} · batch {}: {:.2} updates/s ({:.1} ms/update){}",
+            report.algo,
+            report.hidden,
+            report.critics.map_or("—".into(), |c| c.to_string()),
+            report.batch,
+            report.updates_per_s,
+            report.ms_per_update,
+            match (report.gflop_per_update, report.gflop_per_s) {
+                (Some(g), Some(r)) => format!(" · {g:.2} GFLOP/update · {r:.1} GFLOP/s"),
+                _ => String::new(),
+            }
         );
     }
     Ok(())
