@@ -7,7 +7,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let out_dir = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
     tonic_prost_build::configure()
         .file_descriptor_set_path(out_dir.join("gyro_descriptor.bin"))
-        .compile_protos(&["proto/gyro/sim/v1/sim.proto"], &["proto"])?;
+        .compile_protos(
+            &[
+                "proto/gyro/sim/v1/sim.proto",
+                "proto/gyro/learner/v1/learner.proto",
+            ],
+            &["proto"],
+        )?;
     println!("cargo:rerun-if-changed=proto");
     Ok(())
 }

@@ -30,6 +30,16 @@ pub trait Algorithm: Send {
         rng: &mut RunRng,
         explore: bool,
     ) -> Result<()>;
+    /// One behaviour-cloning pretraining update (spec §4 step 2), for algorithms that have one;
+    /// `None` means the algorithm has no pretraining phase and the loop skips it.
+    fn pretrain_step(&mut self, batch: &Batch, rng: &mut RunRng) -> Result<Option<Vec<Metric>>> {
+        let _ = (batch, rng);
+        Ok(None)
+    }
+    /// Called once when pretraining ends (e.g. to start v_θ and v₀ from the pretrained v_ψ).
+    fn finish_pretraining(&mut self) -> Result<()> {
+        Ok(())
+    }
     /// Writes everything needed to continue exactly (weights, targets, optimizer moments, scalar
     /// state) into the directory `dir`, which exists and is empty.
     fn save(&self, dir: &Path) -> Result<()>;

@@ -25,6 +25,10 @@ use crate::rng::{seeded, RunRng};
 /// What the loop does, in updates and environment steps.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
+    /// Behaviour-cloning pretraining updates on the dataset before offline training (algorithms
+    /// without a pretraining phase skip it).
+    #[serde(default)]
+    pub pretrain_steps: u64,
     /// Updates on the dataset alone.
     pub offline_steps: u64,
     /// Batched environment steps online (each adds `num_envs` transitions).
@@ -52,6 +56,7 @@ pub struct TrainConfig {
 impl Default for TrainConfig {
     fn default() -> Self {
         TrainConfig {
+            pretrain_steps: 0,
             offline_steps: 10_000,
             online_steps: 0,
             batch_size: 256,
@@ -122,6 +127,9 @@ pub trait MetricSink {
 /// Counters and RNG state that, with the algorithm and replay, make a checkpoint exact.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 struct LoopState {
+    /// Pretraining updates done (not counted in `updates`).
+    #[serde(default)]
+    pretrained: u64,
     updates: u64,
     env_steps: u64,
     online_batched_steps: u64,
@@ -229,6 +237,7 @@ impl Trainer<'_> {
         );
         let mut replay = ReplayBuffer::new(cfg.replay_capacity)?;
         let mut state = LoopState {
+            pretrained: 0,
             updates: 0,
             env_steps: 0,
             online_batched_steps: 0,
@@ -290,6 +299,37 @@ impl Trainer<'_> {
             }
             Ok(())
         };
+        // Pretraining (before any offline update; a resumed run past it skips it).
+        if state.updates == 0 && state.pretrained < cfg.pretrain_steps {
+            while state.pretrained < cfg.pretrain_steps {
+                let batch = replay.sample(cfg.batch_size, &mut state.rng, &device)?;
+                let Some(m) = self.algo.pretrain_step(&batch, &mut state.rng)? else {
+                    break;
+                };
+                state.pretrained += 1;
+                if state.pretrained.is_multiple_of(cfg.log_every)
+                    || state.pretrained == cfg.pretrain_steps
+                {
+                    let mut events: Vec<MetricEvent> = m
+                        .into_iter()
+                        .map(|(k, v)| MetricEvent {
+                            key: format!("pretrain/{}", k.rsplit('/').next().unwrap_or(&k)),
+                            value: v,
+                            step: 0,
+                            time: now(&started),
+                        })
+                        .collect();
+                    events.push(MetricEvent {
+                        key: "pretrain/steps".into(),
+                        value: state.pretrained as f64,
+                        step: 0,
+                        time: now(&started),
+                    });
+                    self.sink.record(&events)?;
+                }
+            }
+            self.algo.finish_pretraining()?;
+        }
         // Offline phase.
         while state.updates < cfg.offline_steps {
             let batch = replay.sample(cfg.batch_size, &mut state.rng, &device)?;

@@ -1,11 +1,18 @@
 //! Protocol buffers and generated gRPC code (tonic, prost) of the gyro services.
 //!
 //! - [`sim::v1`]: the batched simulator service `gyro.sim.v1.Simulator`;
+//! - [`learner::v1`]: the learner service `gyro.learner.v1.Learner` (runs, metrics, policies);
 //! - [`FILE_DESCRIPTOR_SET`]: the encoded descriptors, for gRPC reflection.
 
 pub mod sim {
     pub mod v1 {
         tonic::include_proto!("gyro.sim.v1");
+    }
+}
+
+pub mod learner {
+    pub mod v1 {
+        tonic::include_proto!("gyro.learner.v1");
     }
 }
 
@@ -40,6 +47,30 @@ mod tests {
     fn descriptor_set_names_the_service() {
         let set = prost_types_free_check(super::FILE_DESCRIPTOR_SET);
         assert!(set, "descriptor set must mention gyro.sim.v1.Simulator");
+    }
+
+    #[test]
+    fn descriptor_set_names_the_learner_service() {
+        assert!(super::FILE_DESCRIPTOR_SET
+            .windows(b"gyro.learner.v1".len())
+            .any(|w| w == b"gyro.learner.v1"));
+    }
+
+    #[test]
+    fn run_spec_optional_fields_distinguish_absent_from_zero() {
+        use super::learner::v1::RunSpec;
+        let absent = RunSpec {
+            algo: "bc".into(),
+            ..RunSpec::default()
+        };
+        let zero = RunSpec {
+            offline_steps: Some(0),
+            ..absent.clone()
+        };
+        let a = RunSpec::decode(absent.encode_to_vec().as_slice()).unwrap();
+        let z = RunSpec::decode(zero.encode_to_vec().as_slice()).unwrap();
+        assert_eq!(a.offline_steps, None);
+        assert_eq!(z.offline_steps, Some(0));
     }
 
     fn prost_types_free_check(bytes: &[u8]) -> bool {

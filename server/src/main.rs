@@ -1,8 +1,10 @@
 //! `gyro-server`: the gyroscope simulation-and-training server and its headless commands.
 
 mod bench;
+mod compare_cmd;
 mod dataset_cmd;
 mod envargs;
+mod learner;
 mod plot;
 mod sim_commands;
 mod sim_service;
@@ -35,8 +37,14 @@ enum Command {
     Dataset(dataset_cmd::DatasetArgs),
     /// Serve the batched simulator over gRPC (gyro.sim.v1.Simulator, with health and reflection).
     Sim(sim_service::SimArgs),
+    /// Serve the learner: runs, metrics and policies over gRPC (gyro.learner.v1.Learner) and HTTP
+    /// (JSON API, Server-Sent Events, Prometheus /metrics, dashboard), with a SQLite run store.
+    Learner(learner::LearnerArgs),
     /// Train a controller (offline on a dataset, then online in the simulator) into a run directory.
     Train(train_cmd::TrainArgs),
+    /// Compare finished run directories: a table beside the report's TD3 and FL columns, learning
+    /// curves and the KL-tracking plot.
+    Compare(compare_cmd::CompareArgs),
     /// Measure throughput.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -56,8 +64,10 @@ fn main() -> std::process::ExitCode {
         Command::Eval(args) => sim_commands::eval(args),
         Command::Bench(cmd) => bench::run(cmd),
         Command::Sim(args) => sim_service::run(args),
+        Command::Learner(args) => learner::run(args),
         Command::Dataset(args) => dataset_cmd::run(args),
         Command::Train(args) => train_cmd::run(args),
+        Command::Compare(args) => compare_cmd::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

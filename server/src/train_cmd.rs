@@ -11,6 +11,11 @@ use anyhow::{bail, Context};
 use clap::Args;
 use gyro_learner::algo::{AlgoPolicy, Algorithm};
 use gyro_learner::algos::bc::{Bc, BcConfig};
+use gyro_learner::algos::common::config_from_json;
+use gyro_learner::algos::fql::{Fql, FqlConfig};
+use gyro_learner::algos::{
+    Parpi, ParpiConfig, Qam, QamConfig, Sac, SacConfig, Td3, Td3Config, Trqam, TrqamConfig,
+};
 use gyro_learner::datagen;
 use gyro_learner::env::LocalEnv;
 use gyro_learner::rng::seeded;
@@ -21,17 +26,21 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
 /// Algorithms `train` can run in this version.
-pub const ALGORITHMS: &str = "bc";
+pub const ALGORITHMS: &str = "bc, qam, trqam, fql, sac, td3, parpi";
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
-    /// Algorithm: bc (QAM, TRQAM, FQL, SAC, TD3 and ParPI are not available in this version).
+    /// Algorithm: bc, qam, trqam, fql (flow policies); sac, td3, parpi (Gaussian/deterministic).
     #[arg(long)]
     pub algo: String,
     /// Offline data: a preset name (fl-expert, fl-noisy, random, mixed; generated on the fly with
     /// 1000 episodes) or a dataset file written by `gyro-server dataset`.
     #[arg(long)]
     pub dataset: Option<String>,
+    /// Behaviour-cloning pretraining updates before the offline phase (QAM and TRQAM: v_ψ is
+    /// pretrained, then v_θ and v₀ start from it; other algorithms ignore it).
+    #[arg(long, default_value_t = 0)]
+    pub pretrain_steps: u64,
     /// Updates on the dataset before any online step.
     #[arg(long, default_value_t = 10_000)]
     pub offline_steps: u64,
@@ -99,17 +108,46 @@ pub fn build_algorithm(
     seed: u64,
 ) -> anyhow::Result<(Box<dyn Algorithm>, serde_json::Value)> {
     let mut rng = seeded(seed ^ 0xA160_0000);
-    match name {
-        "bc" => {
-            let mut cfg = BcConfig::default();
+    macro_rules! build {
+        ($config:ty, $algo:ty) => {{
+            let mut cfg = <$config>::default();
             for (k, v) in settings {
                 cfg.set(k, v)?;
             }
             let json = serde_json::to_value(&cfg)?;
-            Ok((Box::new(Bc::new(cfg, &mut rng)?), json))
-        }
+            let algo: Box<dyn Algorithm> = Box::new(<$algo>::new(cfg, &mut rng)?);
+            Ok((algo, json))
+        }};
+    }
+    match name {
+        "bc" => build!(BcConfig, Bc),
+        "qam" => build!(QamConfig, Qam),
+        "trqam" => build!(TrqamConfig, Trqam),
+        "fql" => build!(FqlConfig, Fql),
+        "sac" => build!(SacConfig, Sac),
+        "td3" => build!(Td3Config, Td3),
+        "parpi" => build!(ParpiConfig, Parpi),
         other => bail!("unknown or unavailable algorithm `{other}` (available: {ALGORITHMS})"),
     }
+}
+
+/// The algorithm `name` built from a configuration saved as JSON (run.json).
+fn algorithm_from_json(
+    name: &str,
+    config: &serde_json::Value,
+) -> anyhow::Result<Box<dyn Algorithm>> {
+    let mut rng = seeded(0);
+    let json = config.to_string();
+    Ok(match name {
+        "bc" => Box::new(Bc::new(serde_json::from_value(config.clone())?, &mut rng)?),
+        "qam" => Box::new(Qam::new(config_from_json(&json)?, &mut rng)?),
+        "trqam" => Box::new(Trqam::new(config_from_json(&json)?, &mut rng)?),
+        "fql" => Box::new(Fql::new(config_from_json(&json)?, &mut rng)?),
+        "sac" => Box::new(Sac::new(config_from_json(&json)?, &mut rng)?),
+        "td3" => Box::new(Td3::new(config_from_json(&json)?, &mut rng)?),
+        "parpi" => Box::new(Parpi::new(config_from_json(&json)?, &mut rng)?),
+        other => bail!("run.json names algorithm `{other}`, which this version cannot load (available: {ALGORITHMS})"),
+    })
 }
 
 /// Rebuilds the algorithm a run directory describes and loads its latest checkpoint.
@@ -119,11 +157,7 @@ pub fn load_trained(dir: &Path) -> anyhow::Result<(Box<dyn Algorithm>, RunFile, 
         .with_context(|| format!("{} is not a run directory (no run.json)", dir.display()))?;
     let run: RunFile = serde_json::from_str(&text)
         .with_context(|| format!("cannot parse {}", run_path.display()))?;
-    let mut rng = seeded(0);
-    let mut algo: Box<dyn Algorithm> = match run.algo.as_str() {
-        "bc" => Box::new(Bc::new(serde_json::from_value(run.algo_config.clone())?, &mut rng)?),
-        other => bail!("run.json names algorithm `{other}`, which this version cannot load (available: {ALGORITHMS})"),
-    };
+    let mut algo = algorithm_from_json(&run.algo, &run.algo_config)?;
     let checkpoint = latest_checkpoint(&dir.join("checkpoints"))
         .with_context(|| format!("{} has no checkpoint", dir.display()))?;
     algo.load(&checkpoint)
@@ -150,6 +184,7 @@ fn load_dataset(spec: &str, seed: u64) -> anyhow::Result<Dataset> {
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let settings = parse_settings(&args.settings)?;
     let mut train = TrainConfig {
+        pretrain_steps: args.pretrain_steps,
         offline_steps: args.offline_steps,
         online_steps: args.online_steps,
         seed: args.seed,
@@ -159,6 +194,21 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     for (k, v) in &settings {
         if !set_loop(&mut train, k, v)? {
             algo_settings.push((k.clone(), v.clone()));
+        }
+    }
+    // The report's TD3 configuration also fixes the loop's batch and warm-up, unless set.
+    if args.algo == "td3"
+        && algo_settings
+            .iter()
+            .any(|(k, v)| k == "preset" && v == "report")
+    {
+        let given = |key: &str| settings.iter().any(|(k, _)| k == key);
+        if !given("batch_size") {
+            train.batch_size = gyro_learner::algos::td3::Td3Config::report().recommended_batch();
+        }
+        if !given("warmup_steps") {
+            train.warmup_steps =
+                gyro_learner::algos::td3::Td3Config::report().recommended_warmup(train.num_envs);
         }
     }
     let (mut algo, algo_config) = build_algorithm(&args.algo, &algo_settings, args.seed)?;

@@ -1,103 +1,124 @@
-//! `up`: everything on one machine.
-//!
-//! The learner service and dashboard are not built yet, so `up` runs what exists for real: the
-//! batched simulator driven by the FL controller, with live throughput, episode returns and a
-//! periodic evaluation with the protocol of spec §8. It trains nothing and says so.
+//! `up`: everything on one machine, in one process — the learner service (gRPC and HTTP with the
+//! dashboard) training on the in-process simulator, with a default run so a new user sees
+//! training at once.
 
-use std::time::{Duration, Instant};
+use std::collections::BTreeMap;
+use std::time::Duration;
 
 use clap::Args;
-use gyro_sim::eval::{evaluate, EvalOptions};
-use gyro_sim::{BatchEnv, EnvConfig, FlController, Policy, PolicyInput, ACT_DIM};
+
+use crate::learner::auth::Token;
+use crate::learner::manager::Manager;
+use crate::learner::spec::RunSpec;
+use crate::learner::store::Status;
+use crate::learner::{self, LearnerArgs};
 
 #[derive(Args, Debug)]
 pub struct UpArgs {
-    /// Stop after this many seconds (0: run until interrupted).
+    #[command(flatten)]
+    pub server: LearnerArgs,
+    /// Start no default run.
+    #[arg(long)]
+    pub no_default_run: bool,
+    /// Stop after this many seconds (0: run until interrupted). Unfinished runs resume at the
+    /// next start.
     #[arg(long, default_value_t = 0.0)]
     pub duration: f64,
-    /// Instances stepped together by the demo.
-    #[arg(long, default_value_t = 1024)]
-    pub batch: usize,
-    /// Seconds between evaluations.
-    #[arg(long, default_value_t = 10.0)]
-    pub eval_every: f64,
+}
+
+/// The default run: TRQAM when this build has it, else BC; fl-noisy data, a modest budget with
+/// frequent metrics and evaluations so the dashboard's curves start filling within a minute
+/// (TRQAM updates cost far more than BC's, hence its smaller budget).
+pub fn default_spec() -> (RunSpec, Option<&'static str>) {
+    let trqam = crate::train_cmd::build_algorithm("trqam", &[], 0).is_ok();
+    let (algo, offline, online, every, log, note) = if trqam {
+        ("trqam", 1_000, 500, "250", "10", None)
+    } else {
+        (
+            "bc",
+            3_000,
+            1_000,
+            "500",
+            "20",
+            Some("TRQAM is not built into this server yet"),
+        )
+    };
+    let settings: BTreeMap<String, String> = [
+        ("eval_every", every),
+        ("eval_trials", "20"),
+        ("final_eval_trials", "50"),
+        ("checkpoint_every", every),
+        ("log_every", log),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v.to_string()))
+    .collect();
+    (
+        RunSpec {
+            algo: algo.to_string(),
+            dataset: Some("fl-noisy".to_string()),
+            offline_steps: Some(offline),
+            online_steps: Some(online),
+            seed: Some(0),
+            settings,
+        },
+        note,
+    )
+}
+
+/// Starts the default run unless a run is already queued or running (resumed from last time).
+fn start_default_run(manager: &Manager) -> anyhow::Result<()> {
+    let runs = manager
+        .list()
+        .map_err(|e| anyhow::anyhow!(e.message().to_string()))?;
+    if let Some(active) = runs
+        .iter()
+        .find(|r| matches!(r.row.status, Status::Queued | Status::Running))
+    {
+        println!(
+            "  default run: not started — {} ({}) is already training",
+            active.row.id, active.row.spec.algo
+        );
+        return Ok(());
+    }
+    let (spec, note) = default_spec();
+    let run = manager
+        .start(&spec)
+        .map_err(|e| anyhow::anyhow!("the default run was refused: {}", e.message()))?;
+    println!(
+        "  default run: {} — {} on {}, {} offline + {} online steps{}",
+        run.row.id,
+        spec.algo,
+        spec.dataset.as_deref().unwrap_or("no dataset"),
+        spec.offline_steps.unwrap_or(0),
+        spec.online_steps.unwrap_or(0),
+        note.map(|n| format!(" ({n})")).unwrap_or_default()
+    );
+    Ok(())
 }
 
 pub fn run(args: UpArgs) -> anyhow::Result<()> {
-    let valid = args.duration.is_finite()
-        && args.duration >= 0.0
-        && args.eval_every.is_finite()
-        && args.eval_every > 0.0;
-    if !valid {
-        anyhow::bail!("--duration must be ≥ 0 and --eval-every > 0");
+    if !(args.duration.is_finite() && args.duration >= 0.0) {
+        anyhow::bail!("--duration must be ≥ 0");
     }
-    println!("gyro-server up");
-    println!("  dashboard: not available yet — the learner service and HTTP dashboard are not built in this version");
-    println!("  running instead: the batched simulator ({} instances) under the FL controller; no training happens", args.batch);
-    let mut env = BatchEnv::new(EnvConfig::default(), args.batch, 1, 0)?;
-    let mut fl = FlController::default();
-    let mut obs = env.reset().observations.clone();
-    let mut states = Vec::new();
-    let mut actions = vec![0.0f32; args.batch * ACT_DIM];
-    let mut returns = vec![0.0f64; args.batch];
-    let (mut finished, mut return_sum) = (0u64, 0.0f64);
-    let started = Instant::now();
-    let mut last_report = Instant::now();
-    let mut last_eval: Option<Instant> = None;
-    let mut steps_since = 0u64;
-    loop {
-        if last_eval.is_none_or(|t| t.elapsed().as_secs_f64() >= args.eval_every) {
-            let report = evaluate(&mut FlController::default(), &EvalOptions::default())?;
-            println!(
-                "  eval: success rate {:.1} % · θ MAE {:.3} rad · θ settling {} s",
-                100.0 * report.success_rate,
-                report.theta.mae,
-                report
-                    .theta
-                    .settling_time
-                    .map_or("—".into(), |s| format!("{s:.2}"))
-            );
-            last_eval = Some(Instant::now());
+    let token = Token::new(args.server.token.clone())?;
+    learner::runtime()?.block_on(async move {
+        println!("gyro-server up: learner (gRPC + HTTP + dashboard) with the in-process simulator");
+        let (manager, grpc, http, addrs) = learner::bind(&args.server).await?;
+        if !args.no_default_run {
+            let m = manager.clone();
+            tokio::task::spawn_blocking(move || start_default_run(&m)).await??;
         }
-        env.true_states(&mut states);
-        fl.act(
-            &PolicyInput {
-                observations: &obs,
-                states: &states,
-            },
-            &mut actions,
-        )?;
-        let out = env.step(&actions)?;
-        for (i, ret) in returns.iter_mut().enumerate() {
-            if out.first[i] == 1 {
-                continue;
+        learner::announce(&addrs);
+        let duration = args.duration;
+        let stop = async move {
+            if duration > 0.0 {
+                tokio::time::sleep(Duration::from_secs_f64(duration)).await;
+                println!("  stopping after {duration} s");
+            } else {
+                std::future::pending::<()>().await;
             }
-            *ret += out.rewards[i] as f64;
-            if out.truncated[i] == 1 {
-                finished += 1;
-                return_sum += *ret;
-                *ret = 0.0;
-            }
-        }
-        obs.copy_from_slice(&out.observations);
-        steps_since += args.batch as u64;
-        if last_report.elapsed() >= Duration::from_secs(2) {
-            println!(
-                "  sim: {:.2e} env steps/s · {} episodes · mean return {:.2}",
-                steps_since as f64 / last_report.elapsed().as_secs_f64(),
-                finished,
-                if finished > 0 {
-                    return_sum / finished as f64
-                } else {
-                    f64::NAN
-                }
-            );
-            steps_since = 0;
-            last_report = Instant::now();
-        }
-        if args.duration > 0.0 && started.elapsed().as_secs_f64() >= args.duration {
-            println!("  stopped after {:.1} s", started.elapsed().as_secs_f64());
-            return Ok(());
-        }
-    }
+        };
+        learner::serve_until(manager, token, grpc, http, stop).await
+    })
 }

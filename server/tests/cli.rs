@@ -162,15 +162,32 @@ fn bench_sim_reports_steps_per_second_for_both_models() {
 
 #[test]
 fn up_says_what_it_runs_and_stops_when_asked() {
-    let out = gyro(&["up", "--duration", "0.5", "--batch", "64"]);
+    let data = std::env::temp_dir().join(format!("gyro-cli-up-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&data);
+    let started = std::time::Instant::now();
+    let out = gyro(&[
+        "up",
+        "--duration",
+        "0.5",
+        "--listen",
+        "127.0.0.1:0",
+        "--http",
+        "127.0.0.1:0",
+        "--data",
+        data.to_str().unwrap(),
+    ]);
     assert!(
         out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
     let text = String::from_utf8(out.stdout).unwrap();
-    assert!(text.contains("no training happens"), "{text}");
-    assert!(text.contains("eval: success rate"), "{text}");
+    assert!(text.contains("dashboard: http://127.0.0.1:"), "{text}");
+    assert!(text.contains("default run: run-1"), "{text}");
+    assert!(text.contains("stopping after 0.5 s"), "{text}");
+    assert!(started.elapsed().as_secs() < 10, "the run stops promptly");
+    assert!(data.join("runs.sqlite").is_file());
+    std::fs::remove_dir_all(&data).ok();
 }
 
 #[test]

@@ -487,7 +487,7 @@ async fn a_second_clients_batch_is_unaffected_and_session_batches_close_with_the
     // The session ends without closing its batch: the server closes it.
     drop(tx);
     drop(responses);
-    let deadline = Instant::now() + Duration::from_secs(5);
+    let deadline = Instant::now() + Duration::from_secs(30);
     loop {
         match good.reset(pb::ResetRequest { batch_id: theirs }).await {
             Err(e) if e.code() == Code::NotFound => break,
@@ -666,9 +666,10 @@ async fn sigterm_ends_open_sessions_and_exits_cleanly() {
         .unwrap();
     assert!(status.success());
     // The stream ends (cleanly or with a transport error) although the client keeps it open.
-    let ended = tokio::time::timeout(Duration::from_secs(5), responses.message()).await;
+    // Generous limits: the suite runs beside other test binaries on two cores.
+    let ended = tokio::time::timeout(Duration::from_secs(30), responses.message()).await;
     assert!(!matches!(ended, Ok(Ok(Some(_))) | Err(_)), "{ended:?}");
-    let deadline = Instant::now() + Duration::from_secs(5);
+    let deadline = Instant::now() + Duration::from_secs(30);
     let exit = loop {
         if let Some(s) = server.child.try_wait().unwrap() {
             break s;

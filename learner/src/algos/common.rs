@@ -1,0 +1,1794 @@
+//! What QAM (spec §2) and TRQAM (spec §3) share: the configuration of the networks, the critic
+//! ensemble with its pessimistic TD target, the memoryless controlled rollout, the lean adjoint,
+//! the batched adjoint-matching loss with the path-KL estimate D̂, and the agent core that owns
+//! every network, target and optimizer and runs one update. TRQAM is "QAM with these changes",
+//! so the update is written once ([`AmCore::update`]) and parameterized by [`AmScales`].
+//!
+//! # Discrete scheme (h = 1/K, τ_k = k·h, g_k = √(2(1 − τ_k + h)/(τ_k + h)))
+//! - rollout: X_{k+1} = X_k + h(2v_θ(s,X_k,τ_k) − X_k/(τ_k + h)) + √h·g_k·ε_k for k < K−1, and
+//!   X_K = X_{K−1} + h·v_0(s, X_{K−1}, τ_{K−1}) ([`controlled_rollout`]);
+//! - lean adjoint: ã_K = −c·∇_a mean_e Q̄_e(s, clip X_K) (zero outside [−1, 1]);
+//!   ã_k = ã_{k+1} + h·J(X_k)ᵀã_{k+1}, J the x-Jacobian of 2v_0(s,x,τ_k+h) − x/(τ_k+h), one
+//!   hand-written VJP per step through detached v_0 weights ([`lean_adjoint`]);
+//! - L_AM = mean_b Σ_k ‖2(v_θ − v_0)/σ_k + σ_k·ã_k‖², σ_k = g_k·(sigma scale), all K·B rows in one
+//!   tracked forward/backward ([`adjoint_matching`]); D̂ = mean_b Σ_k (2h/g_k²)‖v_θ − v_0‖² from
+//!   the same forward values (parameters before the step).
+//!
+//! # Optimizers
+//! Three Adam instances — critic ensemble, v_ψ, v_θ — stepped once per update from ONE backward
+//! pass of L_Q + L_BC + L_θ. The three losses touch disjoint parameters (v_0, Q̄ and the adjoint
+//! are constants), and Adam is elementwise, so without clipping this is exactly one Adam on the
+//! sum. Global-norm clipping (`grad_clip`, default 1.0 as the official code) is applied per group:
+//! unlike the official single clip over all parameters, a critic gradient spike does not shrink
+//! the policy's step. A group whose gradient norm is not finite skips its step (telemetry
+//! `train/nonfinite_grads` counts them).
+
+use std::collections::HashMap;
+use std::fs;
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use crate::algo::Metric;
+use crate::error::{ensure, invalid, Context, LearnerError, Result};
+use crate::flow::{
+    bc_loss_sampled, clip_action, sample_actions, time_column, velocity, velocity_vjp, FlowConfig,
+    FlowPolicy,
+};
+use crate::nn::{aggregate, concat_inputs, Activation, Aggregate, Mlp, MlpConfig, MlpWeights};
+use crate::optim::{clip_grad_norm, grad_norm, polyak_update, Adam, AdamConfig};
+use crate::params::ParamStore;
+use crate::replay::Batch;
+use crate::rng::{normal, tensor_from_f64, RunRng};
+
+/// Network and optimization settings shared by QAM and TRQAM (keys of `key=value` assignments).
+///
+/// Defaults, chosen for the 9-D gyroscope task (2-D actions): velocity nets 256×3 GELU (the
+/// official code uses 512×4 for 20–60-D manipulation tasks; at 9 + 2 + 1 inputs 256×3 has ample
+/// capacity and costs ≈ 0.27 MFLOP a row, spec §8), an ensemble of E = 2 critics 256×3 with
+/// LayerNorm (the official E = 10 buys pessimism on large offline datasets; with ρ = 0.5 two
+/// members already give the pessimistic target mean − ¼·|Q̄₁ − Q̄₂| at a fifth of the critic
+/// cost),
+/// ρ = 0.5, γ = 0.995, τ = 0.005, K = 10, Adam 3e-4 with global-norm clipping at 1.0.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct AmConfig {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    /// K, flow steps of the sampler, the rollout and the adjoint.
+    pub flow_steps: usize,
+    /// Hidden widths of the velocity networks v_ψ, v_0, v_θ.
+    pub hidden: Vec<usize>,
+    /// Nonlinearity of the velocity networks and the critics.
+    pub activation: Activation,
+    /// LayerNorm in the velocity networks (the official default: off).
+    pub flow_layer_norm: bool,
+    /// Hidden widths of each critic.
+    pub critic_hidden: Vec<usize>,
+    /// LayerNorm in the critics (the official default: on).
+    pub critic_layer_norm: bool,
+    /// E, critic ensemble members.
+    pub critics: usize,
+    /// How the target ensemble is combined (`mean-std`, `min`, `mean`).
+    pub aggregate: Aggregate,
+    /// ρ of the `mean-std` target.
+    pub rho: f64,
+    /// γ.
+    pub discount: f64,
+    /// Polyak rate of Q̄ and v_0.
+    pub tau: f64,
+    /// Adam learning rate of all three groups.
+    pub lr: f64,
+    /// Global-norm gradient clipping per group; 0 disables it.
+    pub grad_clip: f64,
+}
+
+impl Default for AmConfig {
+    fn default() -> Self {
+        AmConfig {
+            obs_dim: gyro_sim::OBS_DIM,
+            act_dim: gyro_sim::ACT_DIM,
+            flow_steps: 10,
+            hidden: vec![256, 256, 256],
+            activation: Activation::Gelu,
+            flow_layer_norm: false,
+            critic_hidden: vec![256, 256, 256],
+            critic_layer_norm: true,
+            critics: 2,
+            aggregate: Aggregate::MeanStd,
+            rho: 0.5,
+            discount: 0.995,
+            tau: 0.005,
+            lr: 3e-4,
+            grad_clip: 1.0,
+        }
+    }
+}
+
+impl AmConfig {
+    pub fn flow_config(&self) -> FlowConfig {
+        FlowConfig {
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            hidden: self.hidden.clone(),
+            activation: self.activation,
+            layer_norm: self.flow_layer_norm,
+            init: Default::default(),
+            steps: self.flow_steps,
+        }
+    }
+
+    /// One critic: [s; a] → 1.
+    pub fn critic_config(&self) -> MlpConfig {
+        MlpConfig::new(self.obs_dim + self.act_dim, &self.critic_hidden, 1)
+            .with_activation(self.activation)
+            .with_layer_norm(self.critic_layer_norm)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        self.flow_config().validate()?;
+        self.critic_config().validate()?;
+        ensure!(
+            self.critics >= 1,
+            "critics must be ≥ 1, got {}",
+            self.critics
+        );
+        ensure!(
+            self.rho.is_finite() && self.rho >= 0.0,
+            "rho must be ≥ 0, got {}",
+            self.rho
+        );
+        ensure!(
+            (0.0..=1.0).contains(&self.discount),
+            "discount must lie in [0, 1], got {}",
+            self.discount
+        );
+        ensure!(
+            (0.0..=1.0).contains(&self.tau),
+            "tau must lie in [0, 1], got {}",
+            self.tau
+        );
+        AdamConfig::default().with_lr(self.lr).validate()?;
+        ensure!(
+            self.grad_clip.is_finite() && self.grad_clip >= 0.0,
+            "grad_clip must be ≥ 0 (0 = off), got {}",
+            self.grad_clip
+        );
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// key=value configuration
+// ---------------------------------------------------------------------------------------------
+
+/// Parses `raw` as a value of the same JSON kind as `current`.
+fn parse_like(current: &Value, raw: &str) -> std::result::Result<Value, String> {
+    let number = |s: &str| -> std::result::Result<Value, String> {
+        let s = s.trim();
+        if let Ok(u) = s.parse::<u64>() {
+            return Ok(Value::from(u));
+        }
+        if let Ok(i) = s.parse::<i64>() {
+            return Ok(Value::from(i));
+        }
+        let f: f64 = s.parse().map_err(|_| format!("`{s}` is not a number"))?;
+        serde_json::Number::from_f64(f)
+            .map(Value::Number)
+            .ok_or_else(|| format!("`{s}` is not a finite number"))
+    };
+    match current {
+        Value::Number(_) => number(raw),
+        Value::Bool(_) => raw
+            .trim()
+            .parse::<bool>()
+            .map(Value::Bool)
+            .map_err(|_| format!("`{raw}` is not true or false")),
+        Value::String(_) => Ok(Value::String(raw.trim().trim_matches('"').to_string())),
+        Value::Array(_) => {
+            if let Some((w, n)) = raw.trim().split_once('x') {
+                let w = number(w)?;
+                let n: usize = n
+                    .trim()
+                    .parse()
+                    .map_err(|_| format!("`{raw}` is not WIDTHxDEPTH"))?;
+                return Ok(Value::Array(vec![w; n]));
+            }
+            let inner = raw.trim().trim_start_matches('[').trim_end_matches(']');
+            if inner.trim().is_empty() {
+                return Ok(Value::Array(vec![]));
+            }
+            inner
+                .split(',')
+                .map(number)
+                .collect::<std::result::Result<Vec<_>, _>>()
+                .map(Value::Array)
+        }
+        _ => serde_json::from_str(raw).map_err(|e| format!("`{raw}`: {e}")),
+    }
+}
+
+/// Splits `key=value`.
+pub fn split_assignment(assignment: &str) -> Result<(&str, &str)> {
+    assignment
+        .split_once('=')
+        .map(|(k, v)| (k.trim(), v.trim()))
+        .ok_or_else(|| invalid(format!("`{assignment}` is not a key=value assignment")))
+}
+
+/// Sets one field of a flat serde configuration from its key and a string value. Numbers,
+/// booleans, enum names (`mean-std`) and lists (`256x3`, `256,256` or `[256,256]`) are accepted;
+/// an unknown key or an unparsable value is an error naming the key, the value and the valid keys.
+pub fn set_config_field<T: Serialize + DeserializeOwned>(
+    config: &mut T,
+    key: &str,
+    raw: &str,
+) -> Result<()> {
+    let key = key.trim();
+    let mut value = serde_json::to_value(&*config)
+        .map_err(|e| invalid(format!("serializing the configuration: {e}")))?;
+    let map = value
+        .as_object_mut()
+        .ok_or_else(|| invalid("the configuration is not a key-value map"))?;
+    let current = map.get(key).ok_or_else(|| {
+        let mut keys: Vec<&str> = map.keys().map(String::as_str).collect();
+        keys.sort_unstable();
+        invalid(format!(
+            "unknown configuration key `{key}`; valid keys: {}",
+            keys.join(", ")
+        ))
+    })?;
+    let new = parse_like(current, raw).map_err(|e| invalid(format!("`{key}={raw}`: {e}")))?;
+    map.insert(key.to_string(), new);
+    *config = serde_json::from_value(value).map_err(|e| invalid(format!("`{key}={raw}`: {e}")))?;
+    Ok(())
+}
+
+/// Applies several `key=value` assignments in order.
+pub fn apply_assignments<T, I, S>(config: &mut T, assignments: I) -> Result<()>
+where
+    T: Serialize + DeserializeOwned,
+    I: IntoIterator<Item = S>,
+    S: AsRef<str>,
+{
+    for a in assignments {
+        let (k, v) = split_assignment(a.as_ref())?;
+        set_config_field(config, k, v)?;
+    }
+    Ok(())
+}
+
+/// Deserializes a configuration from JSON, rejecting keys the configuration does not have
+/// (flattened serde structs cannot use `deny_unknown_fields`).
+pub fn config_from_json<T: Serialize + DeserializeOwned + Default>(json: &str) -> Result<T> {
+    let given: Value =
+        serde_json::from_str(json).map_err(|e| invalid(format!("configuration JSON: {e}")))?;
+    let known = serde_json::to_value(T::default())
+        .map_err(|e| invalid(format!("serializing the default configuration: {e}")))?;
+    if let (Some(g), Some(k)) = (given.as_object(), known.as_object()) {
+        if let Some(bad) = g.keys().find(|key| !k.contains_key(*key)) {
+            return Err(invalid(format!("unknown configuration key `{bad}`")));
+        }
+    }
+    serde_json::from_value(given).map_err(|e| invalid(format!("configuration JSON: {e}")))
+}
+
+// ---------------------------------------------------------------------------------------------
+// The discrete memoryless scheme
+// ---------------------------------------------------------------------------------------------
+
+/// g_k = √(2(1 − τ_k + h)/(τ_k + h)) of the memoryless schedule with the offset h.
+pub fn memoryless_g(k: usize, steps: usize) -> f64 {
+    let h = 1.0 / steps as f64;
+    let tau = k as f64 * h;
+    (2.0 * (1.0 - tau + h) / (tau + h)).sqrt()
+}
+
+/// States of one controlled rollout: X_0..X_{K−1} (where the loss is evaluated) and X_K.
+#[derive(Clone, Debug)]
+pub struct Rollout {
+    pub xs: Vec<Tensor>,
+    pub terminal: Tensor,
+}
+
+/// The controlled memoryless rollout (spec §2.3) from `x0` [B, d] with noise `noise`
+/// [K−1, B, d] (ignored for K = 1). Pass detached weights: nothing here needs a gradient.
+pub fn controlled_rollout(
+    theta: &MlpWeights,
+    v0: &MlpWeights,
+    s: &Tensor,
+    x0: &Tensor,
+    noise: &Tensor,
+    steps: usize,
+) -> Result<Rollout> {
+    ensure!(steps >= 1, "the rollout needs at least one step");
+    let (b, d) = x0.dims2().ctx("rollout x₀")?;
+    if steps > 1 {
+        ensure!(
+            noise.dims() == [steps - 1, b, d],
+            "rollout noise has shape {:?}, expected [{}, {b}, {d}]",
+            noise.dims(),
+            steps - 1
+        );
+    }
+    let h = 1.0 / steps as f64;
+    let (dtype, dev) = (x0.dtype(), x0.device());
+    let mut xs = Vec::with_capacity(steps);
+    let mut x = x0.clone();
+    for k in 0..steps - 1 {
+        xs.push(x.clone());
+        let tau = k as f64 * h;
+        let v = velocity(theta, s, &x, &time_column(tau, b, dtype, dev)?)?;
+        let eps = noise.get(k).ctx("rollout noise")?;
+        // x + h(2v − x/(τ+h)) + √h·g·ε = x(1 − h/(τ+h)) + 2h·v + √h·g·ε
+        x = (x.affine(1.0 - h / (tau + h), 0.0)? + (v * (2.0 * h))?)
+            .and_then(|y| y + (eps * (h.sqrt() * memoryless_g(k, steps)))?)
+            .with_ctx(|| format!("rollout step {k}"))?;
+    }
+    xs.push(x.clone());
+    let tau = (steps - 1) as f64 * h;
+    let v = velocity(v0, s, &x, &time_column(tau, b, dtype, dev)?)?;
+    let terminal = (x + (v * h)?).ctx("rollout last (base) step")?;
+    Ok(Rollout { xs, terminal })
+}
+
+/// J(x)ᵀa for J the x-Jacobian of x ↦ 2v_0(s, x, t) − x/t: one reverse pass through v_0.
+pub fn adjoint_vjp(v0: &MlpWeights, s: &Tensor, x: &Tensor, t: f64, a: &Tensor) -> Result<Tensor> {
+    let rows = x.dims().first().copied().unwrap_or(0);
+    let col = time_column(t, rows, x.dtype(), x.device())?;
+    let (_, gx) = velocity_vjp(v0, s, x, &col, a)?;
+    (gx * 2.0)
+        .and_then(|g| g - a.affine(1.0 / t, 0.0)?)
+        .ctx("adjoint vjp")
+}
+
+/// The lean adjoint (spec §2.4): ã_0..ã_{K−1} from ã_K = `terminal`, given X_0..X_{K−1}.
+pub fn lean_adjoint(
+    v0: &MlpWeights,
+    s: &Tensor,
+    xs: &[Tensor],
+    terminal: &Tensor,
+) -> Result<Vec<Tensor>> {
+    let steps = xs.len();
+    ensure!(steps >= 1, "the adjoint needs at least one state");
+    let h = 1.0 / steps as f64;
+    let mut out = vec![terminal.clone(); steps];
+    let mut a = terminal.clone();
+    for k in (0..steps).rev() {
+        let jt = adjoint_vjp(v0, s, &xs[k], k as f64 * h + h, &a)?;
+        a = (a + (jt * h)?).with_ctx(|| format!("adjoint step {k}"))?;
+        out[k] = a.clone();
+    }
+    Ok(out)
+}
+
+/// ∇_a mean_e Q_e(s, clip(x)) [B, d] for an ensemble (or single critic) on [s; a], by one
+/// hand-written reverse pass; components of `x` outside [−1, 1] get gradient zero (the clip).
+/// Also returns mean_e Q_e(s, clip(x)), shape `[B]`.
+pub fn critic_action_grad(q: &MlpWeights, s: &Tensor, x: &Tensor) -> Result<(Tensor, Tensor)> {
+    let (b, d) = x.dims2().ctx("critic action gradient: actions")?;
+    let obs = s.dims2().ctx("critic action gradient: observations")?.1;
+    let a = clip_action(x)?;
+    let input = concat_inputs(&[s, &a])?;
+    let members = q.members().unwrap_or(1);
+    let shape: Vec<usize> = match q.members() {
+        Some(e) => vec![e, b, 1],
+        None => vec![b, 1],
+    };
+    let cot = Tensor::ones(shape, x.dtype(), x.device())
+        .and_then(|c| c.affine(1.0 / members as f64, 0.0))
+        .ctx("critic cotangent")?;
+    let (y, g) = q.vjp(&input, &cot)?;
+    let mask = x
+        .abs()
+        .and_then(|m| m.le(1.0))
+        .and_then(|m| m.to_dtype(x.dtype()))
+        .ctx("clip mask")?;
+    let grad = g
+        .narrow(1, obs, d)
+        .and_then(|g| g.mul(&mask))
+        .ctx("action part of the critic gradient")?;
+    let value = match q.members() {
+        Some(_) => y.mean(0).and_then(|v| v.squeeze(1)),
+        None => y.squeeze(1),
+    }
+    .ctx("critic value")?;
+    Ok((grad, value))
+}
+
+/// The adjoint-matching loss and the KL estimate of one rollout.
+pub struct AmTerms {
+    /// L_AM + kl_penalty·D̂ as a tracked scalar (parameter gradients into v_θ only).
+    pub loss: Tensor,
+    /// L_AM.
+    pub am_loss: f64,
+    /// D̂ = mean_b Σ_k (2h/g_k²)‖v_θ − v_0‖² (parameters before the step).
+    pub kl: f64,
+}
+
+/// L_AM over all K time points in one batched pass of K·B rows (spec §2.5): `theta` tracked,
+/// `v0` detached, σ_k = g_k·`sigma_scale`; `kl_penalty` > 0 adds kl_penalty·D̂ with its gradient
+/// (TRQAM's external-λ variant).
+pub fn adjoint_matching(
+    theta: &MlpWeights,
+    v0: &MlpWeights,
+    s: &Tensor,
+    xs: &[Tensor],
+    adjoints: &[Tensor],
+    sigma_scale: f64,
+    kl_penalty: f64,
+) -> Result<AmTerms> {
+    let steps = xs.len();
+    ensure!(
+        steps >= 1 && adjoints.len() == steps,
+        "adjoint matching needs K states and K adjoints, got {} and {}",
+        xs.len(),
+        adjoints.len()
+    );
+    let b = s.dims2().ctx("adjoint matching: observations")?.0;
+    let (dtype, dev) = (s.dtype(), s.device());
+    let h = 1.0 / steps as f64;
+    let (mut tau, mut two_over_sigma, mut sigma, mut kl_w) = (
+        Vec::with_capacity(steps * b),
+        Vec::with_capacity(steps * b),
+        Vec::with_capacity(steps * b),
+        Vec::with_capacity(steps * b),
+    );
+    for k in 0..steps {
+        let g = memoryless_g(k, steps);
+        let sg = g * sigma_scale;
+        for _ in 0..b {
+            tau.push(k as f64 * h);
+            two_over_sigma.push(2.0 / sg);
+            sigma.push(sg);
+            kl_w.push(2.0 * h / (g * g));
+        }
+    }
+    let col = |v: Vec<f64>| tensor_from_f64(v, (steps * b, 1), dtype, dev);
+    let (tau, two_over_sigma, sigma, kl_w) =
+        (col(tau)?, col(two_over_sigma)?, col(sigma)?, col(kl_w)?);
+    let s_rep = Tensor::cat(&vec![s; steps], 0).ctx("repeating observations")?;
+    let x = Tensor::cat(xs, 0).ctx("stacking rollout states")?;
+    let adj = Tensor::cat(adjoints, 0).ctx("stacking adjoints")?;
+    let vt = velocity(theta, &s_rep, &x, &tau)?;
+    let vb = velocity(v0, &s_rep, &x, &tau)?;
+    let diff = (vt - vb).ctx("v_θ − v_0")?;
+    let am = diff
+        .broadcast_mul(&two_over_sigma)
+        .and_then(|r| r + adj.broadcast_mul(&sigma)?)
+        .and_then(|r| r.sqr())
+        .and_then(|r| r.sum_all())
+        .and_then(|r| r / b as f64)
+        .ctx("L_AM")?;
+    let kl_t = diff
+        .sqr()
+        .and_then(|d| d.broadcast_mul(&kl_w))
+        .and_then(|d| d.sum_all())
+        .and_then(|d| d / b as f64)
+        .ctx("D̂")?;
+    let am_loss = scalar(&am)?;
+    let kl = scalar(&kl_t)?;
+    let loss = if kl_penalty > 0.0 {
+        (am + (kl_t * kl_penalty)?).ctx("L_AM + λ·D̂")?
+    } else {
+        am
+    };
+    Ok(AmTerms { loss, am_loss, kl })
+}
+
+pub(crate) fn scalar(t: &Tensor) -> Result<f64> {
+    t.to_dtype(DType::F64)
+        .and_then(|t| t.to_scalar::<f64>())
+        .ctx("reading a scalar")
+}
+
+// ---------------------------------------------------------------------------------------------
+// The agent core
+// ---------------------------------------------------------------------------------------------
+
+/// How one update scales the adjoint-matching problem (the only thing QAM and TRQAM differ in).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AmScales {
+    /// c in ã_K = −c·∇_a Q̄ (QAM: inv_temp; TRQAM: 1).
+    pub adjoint: f64,
+    /// σ_k = g_k·sigma (QAM: 1; TRQAM internal: 1/√(κλ); external: 1/√κ).
+    pub sigma: f64,
+    /// Weight of a differentiable D̂ term in v_θ's loss (TRQAM external: λ; otherwise 0).
+    pub kl_penalty: f64,
+}
+
+/// ∇_a Q(s, a) of a critic the caller supplies instead of the learned one (tests, bandits):
+/// given s [B, obs] and clipped actions [B, d], returns the gradient [B, d].
+pub type FixedCritic<'a> = &'a dyn Fn(&Tensor, &Tensor) -> Result<Tensor>;
+
+/// Result of [`AmCore::update`]: telemetry and the KL estimate (for TRQAM's dual step).
+pub struct AmUpdate {
+    pub metrics: Vec<Metric>,
+    pub kl: f64,
+}
+
+/// Every network, target and optimizer of a QAM/TRQAM agent, and the shared update.
+///
+/// v_θ and v_0 start as copies of v_ψ (spec §4: v_θ initialized from v_ψ; the official code draws
+/// v_θ independently, which makes the first updates fight a large v_θ − v_0 gap).
+pub struct AmCore {
+    config: AmConfig,
+    critic_store: ParamStore,
+    critic: Mlp,
+    critic_target_store: ParamStore,
+    critic_target: Mlp,
+    bc_store: ParamStore,
+    bc: FlowPolicy,
+    v0_store: ParamStore,
+    v0: FlowPolicy,
+    policy_store: ParamStore,
+    policy: FlowPolicy,
+    adam_critic: Adam,
+    adam_bc: Adam,
+    adam_policy: Adam,
+    /// Updates of [`AmCore::update`] (counts of the fixed-critic ones included).
+    updates: u64,
+    /// BC pretraining steps of [`AmCore::bc_step`].
+    bc_updates: u64,
+}
+
+const FILES: [&str; 8] = [
+    "critic",
+    "critic_target",
+    "bc_flow",
+    "reference_flow",
+    "policy_flow",
+    "adam_critic",
+    "adam_bc",
+    "adam_policy",
+];
+
+impl AmCore {
+    /// Seeded initialization: the critic ensemble, then v_ψ (copied into v_0 and v_θ).
+    pub fn new(config: &AmConfig, rng: &mut RunRng) -> Result<AmCore> {
+        config.validate()?;
+        let mut critic_store = ParamStore::cpu_f32();
+        let critic = Mlp::new_ensemble(
+            &mut critic_store,
+            "critic",
+            &config.critic_config(),
+            config.critics,
+            rng,
+        )?;
+        let critic_target_store = critic_store.deep_copy()?;
+        let critic_target = critic.bind(&critic_target_store)?;
+        let mut bc_store = ParamStore::cpu_f32();
+        let bc = FlowPolicy::new(&mut bc_store, "flow", &config.flow_config(), rng)?;
+        let v0_store = bc_store.deep_copy()?;
+        let v0 = bc.bind(&v0_store)?;
+        let policy_store = bc_store.deep_copy()?;
+        let policy = bc.bind(&policy_store)?;
+        let adam = |s: &ParamStore| Adam::new(s, AdamConfig::default().with_lr(config.lr));
+        Ok(AmCore {
+            adam_critic: adam(&critic_store)?,
+            adam_bc: adam(&bc_store)?,
+            adam_policy: adam(&policy_store)?,
+            config: config.clone(),
+            critic_store,
+            critic,
+            critic_target_store,
+            critic_target,
+            bc_store,
+            bc,
+            v0_store,
+            v0,
+            policy_store,
+            policy,
+            updates: 0,
+            bc_updates: 0,
+        })
+    }
+
+    pub fn config(&self) -> &AmConfig {
+        &self.config
+    }
+
+    /// v_θ, the fine-tuned policy that acts.
+    pub fn policy(&self) -> &FlowPolicy {
+        &self.policy
+    }
+
+    /// v_0, the Polyak target of v_ψ (the reference).
+    pub fn reference(&self) -> &FlowPolicy {
+        &self.v0
+    }
+
+    /// v_ψ, the BC flow.
+    pub fn bc_policy(&self) -> &FlowPolicy {
+        &self.bc
+    }
+
+    pub fn critic(&self) -> &Mlp {
+        &self.critic
+    }
+
+    pub fn critic_target(&self) -> &Mlp {
+        &self.critic_target
+    }
+
+    pub fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    pub fn bc_updates(&self) -> u64 {
+        self.bc_updates
+    }
+
+    /// Every parameter store: (file stem, store), targets included.
+    pub fn stores(&self) -> [(&'static str, &ParamStore); 5] {
+        [
+            (FILES[0], &self.critic_store),
+            (FILES[1], &self.critic_target_store),
+            (FILES[2], &self.bc_store),
+            (FILES[3], &self.v0_store),
+            (FILES[4], &self.policy_store),
+        ]
+    }
+
+    fn dtype(&self) -> DType {
+        self.bc_store.dtype()
+    }
+
+    fn device(&self) -> Device {
+        self.bc_store.device().clone()
+    }
+
+    fn tensor(&self, t: &Tensor) -> Result<Tensor> {
+        t.to_dtype(self.dtype())
+            .and_then(|t| t.to_device(&self.device()))
+            .ctx("batch tensor")
+    }
+
+    fn check_batch(&self, batch: &Batch) -> Result<()> {
+        let b = batch.len();
+        let (o, a) = (self.config.obs_dim, self.config.act_dim);
+        ensure!(b >= 1, "an update needs a non-empty batch");
+        ensure!(
+            batch.observations.dims() == [b, o]
+                && batch.next_observations.dims() == [b, o]
+                && batch.actions.dims() == [b, a]
+                && batch.terminals.dims() == [b],
+            "batch shapes: observations {:?}, next {:?}, actions {:?}, terminals {:?}, expected [{b}, {o}], [{b}, {a}], [{b}]",
+            batch.observations.dims(),
+            batch.next_observations.dims(),
+            batch.actions.dims(),
+            batch.terminals.dims()
+        );
+        Ok(())
+    }
+
+    /// Actions of v_θ's ODE sampler for N observations (row-major N × obs → N × d); x₀ ~ N(0, I)
+    /// from `rng`.
+    pub fn act(&self, observations: &[f32], actions: &mut [f32], rng: &mut RunRng) -> Result<()> {
+        let (o, d) = (self.config.obs_dim, self.config.act_dim);
+        ensure!(
+            observations.len().is_multiple_of(o) && actions.len() * o == observations.len() * d,
+            "{} observation values and {} action slots do not describe N × {o} → N × {d}",
+            observations.len(),
+            actions.len()
+        );
+        let n = observations.len() / o;
+        if n == 0 {
+            return Ok(());
+        }
+        let s = Tensor::from_slice(observations, (n, o), &self.device())
+            .and_then(|s| s.to_dtype(self.dtype()))
+            .ctx("observations")?;
+        let x0 = normal(rng, (n, d), self.dtype(), &self.device())?;
+        let a: Vec<f32> = self
+            .policy
+            .act(&s, &x0)?
+            .to_dtype(DType::F32)
+            .and_then(|a| a.flatten_all())
+            .and_then(|a| a.to_vec1())
+            .ctx("reading actions")?;
+        actions.copy_from_slice(&a);
+        Ok(())
+    }
+
+    /// Steps v_ψ, v_θ and (with `critic`) the critic from one backward pass of `total`; returns how many
+    /// skipped their step for a non-finite gradient.
+    fn step(&mut self, total: &Tensor, critic: bool) -> Result<usize> {
+        let mut grads = total.backward().ctx("backward of the update loss")?;
+        let clip = self.config.grad_clip;
+        let mut skipped = 0;
+        let mut groups: Vec<(&ParamStore, &mut Adam)> = vec![
+            (&self.bc_store, &mut self.adam_bc),
+            (&self.policy_store, &mut self.adam_policy),
+        ];
+        if critic {
+            groups.insert(0, (&self.critic_store, &mut self.adam_critic));
+        }
+        for (store, adam) in groups {
+            let norm = if clip > 0.0 {
+                clip_grad_norm(&mut grads, store, clip)?
+            } else {
+                grad_norm(&grads, store)?
+            };
+            if norm.is_finite() {
+                adam.step(&grads)?;
+            } else {
+                skipped += 1;
+            }
+        }
+        Ok(skipped)
+    }
+
+    /// The TD loss Σ_e mean_b (Q_e(s,a) − y)² with y = r + γ(1 − terminal)·agg Q̄(s′, a′),
+    /// a′ = clip(ODE of v_θ at s′); returns (loss, mean Q(s, a)).
+    fn critic_loss(&self, batch: &Batch, rng: &mut RunRng) -> Result<(Tensor, f64)> {
+        let c = &self.config;
+        let s = self.tensor(&batch.observations)?;
+        let a = self.tensor(&batch.actions)?;
+        let r = self.tensor(&batch.rewards)?;
+        let done = self.tensor(&batch.terminals)?;
+        let s2 = self.tensor(&batch.next_observations)?;
+        let b = batch.len();
+        let x0 = normal(rng, (b, c.act_dim), self.dtype(), &self.device())?;
+        let a2 = sample_actions(&self.policy.net().detached(), &s2, &x0, c.flow_steps)?;
+        let q2 = self
+            .critic_target
+            .detached()
+            .forward_cat(&[&s2, &a2])?
+            .squeeze(2)
+            .ctx("target values")?;
+        let next = aggregate(&q2, c.aggregate, c.rho)?;
+        let y = done
+            .affine(-c.discount, c.discount)
+            .and_then(|m| m.mul(&next))
+            .and_then(|v| v + r)
+            .ctx("TD target")?;
+        let q = self
+            .critic
+            .forward_cat(&[&s, &a])?
+            .squeeze(2)
+            .ctx("Q(s, a)")?;
+        let loss = q
+            .broadcast_sub(&y)
+            .and_then(|e| e.sqr())
+            .and_then(|e| e.mean(1))
+            .and_then(|e| e.sum_all())
+            .ctx("L_Q")?;
+        let q_mean = scalar(&q.mean_all().ctx("mean Q")?)?;
+        Ok((loss, q_mean))
+    }
+
+    /// One L_BC step on v_ψ alone (BC pretraining, spec §4); call [`AmCore::sync_policy_from_bc`]
+    /// when it is done.
+    pub fn bc_step(&mut self, batch: &Batch, rng: &mut RunRng) -> Result<Vec<Metric>> {
+        self.check_batch(batch)?;
+        let s = self.tensor(&batch.observations)?;
+        let a = self.tensor(&batch.actions)?;
+        let loss = bc_loss_sampled(&self.bc.net().weights(), &s, &a, rng)?;
+        let value = scalar(&loss)?;
+        let mut grads = loss.backward().ctx("backward of L_BC")?;
+        let norm = if self.config.grad_clip > 0.0 {
+            clip_grad_norm(&mut grads, &self.bc_store, self.config.grad_clip)?
+        } else {
+            grad_norm(&grads, &self.bc_store)?
+        };
+        if norm.is_finite() {
+            self.adam_bc.step(&grads)?;
+        }
+        self.bc_updates += 1;
+        Ok(vec![("train/bc_loss".to_string(), value)])
+    }
+
+    /// Sets the learning rate of all three optimizers (schedules; the moments are kept).
+    pub fn set_lr(&mut self, lr: f64) -> Result<()> {
+        self.adam_critic.set_lr(lr)?;
+        self.adam_bc.set_lr(lr)?;
+        self.adam_policy.set_lr(lr)
+    }
+
+    /// Copies v_ψ into v_θ and v_0 (after BC pretraining, spec §4) and clears v_θ's Adam moments.
+    pub fn sync_policy_from_bc(&mut self) -> Result<()> {
+        self.v0_store.copy_from(&self.bc_store)?;
+        self.policy_store.copy_from(&self.bc_store)?;
+        self.adam_policy = Adam::new(&self.policy_store, *self.adam_policy.config())?;
+        Ok(())
+    }
+
+    /// One update (spec §2 steps 1–6, with the scaling of `scales`). With `fixed` the critic is
+    /// not learned: ã_K comes from the given ∇_a Q, and the critic and Q̄ are left alone.
+    pub fn update(
+        &mut self,
+        batch: &Batch,
+        rng: &mut RunRng,
+        scales: AmScales,
+        fixed: Option<FixedCritic<'_>>,
+    ) -> Result<AmUpdate> {
+        self.check_batch(batch)?;
+        let c = self.config.clone();
+        // 1. critic
+        let critic = match fixed {
+            None => Some(self.critic_loss(batch, rng)?),
+            Some(_) => None,
+        };
+        let s = self.tensor(&batch.observations)?;
+        let a = self.tensor(&batch.actions)?;
+        let b = batch.len();
+        // 2. BC
+        let bc = bc_loss_sampled(&self.bc.net().weights(), &s, &a, rng)?;
+        // 3. controlled rollout
+        let (theta_d, v0_d) = (self.policy.net().detached(), self.v0.net().detached());
+        let x0 = normal(rng, (b, c.act_dim), self.dtype(), &self.device())?;
+        let noise = normal(
+            rng,
+            (c.flow_steps.saturating_sub(1).max(1), b, c.act_dim),
+            self.dtype(),
+            &self.device(),
+        )?;
+        let roll = controlled_rollout(&theta_d, &v0_d, &s, &x0, &noise, c.flow_steps)?;
+        // 4. lean adjoint
+        let grad = match fixed {
+            None => critic_action_grad(&self.critic_target.detached(), &s, &roll.terminal)?.0,
+            Some(f) => {
+                let mask = roll
+                    .terminal
+                    .abs()
+                    .and_then(|m| m.le(1.0))
+                    .and_then(|m| m.to_dtype(self.dtype()))
+                    .ctx("clip mask")?;
+                f(&s, &clip_action(&roll.terminal)?)?
+                    .mul(&mask)
+                    .ctx("fixed critic gradient")?
+            }
+        };
+        let a_k = (grad * (-scales.adjoint)).ctx("ã_K")?;
+        let adjoint_norm = scalar(
+            &a_k.sqr()
+                .and_then(|t| t.sum(1))
+                .and_then(|t| t.sqrt())
+                .and_then(|t| t.mean_all())
+                .ctx("|ã_K|")?,
+        )?;
+        let adjoints = lean_adjoint(&v0_d, &s, &roll.xs, &a_k)?;
+        // 5. adjoint matching on v_θ
+        let am = adjoint_matching(
+            &self.policy.net().weights(),
+            &v0_d,
+            &s,
+            &roll.xs,
+            &adjoints,
+            scales.sigma,
+            scales.kl_penalty,
+        )?;
+        // 6. one backward, three Adam steps, Polyak
+        let bc_value = scalar(&bc)?;
+        let mut total = (am.loss + bc).ctx("L_BC + L_θ")?;
+        let (critic_value, q_mean) = match critic {
+            Some((lq, qm)) => {
+                let v = scalar(&lq)?;
+                total = (total + lq).ctx("L_Q + L_BC + L_θ")?;
+                (v, qm)
+            }
+            None => (0.0, 0.0),
+        };
+        let skipped = self.step(&total, fixed.is_none())?;
+        if fixed.is_none() {
+            polyak_update(&self.critic_target_store, &self.critic_store, c.tau)?;
+        }
+        polyak_update(&self.v0_store, &self.bc_store, c.tau)?;
+        self.updates += 1;
+        let metrics = vec![
+            ("train/critic_loss".to_string(), critic_value),
+            ("train/bc_loss".to_string(), bc_value),
+            ("train/am_loss".to_string(), am.am_loss),
+            ("train/q_mean".to_string(), q_mean),
+            ("train/adjoint_norm".to_string(), adjoint_norm),
+            ("train/path_kl".to_string(), am.kl),
+            ("train/nonfinite_grads".to_string(), skipped as f64),
+        ];
+        Ok(AmUpdate { metrics, kl: am.kl })
+    }
+
+    /// Writes every store and optimizer state, and `state` (the caller's scalars) with the
+    /// algorithm's name and configuration as `state.json`, into `dir`.
+    pub fn save(
+        &self,
+        dir: &Path,
+        algorithm: &str,
+        config_json: &str,
+        mut state: serde_json::Map<String, Value>,
+    ) -> Result<()> {
+        state.insert("algorithm".into(), Value::from(algorithm));
+        state.insert("config_json".into(), Value::from(config_json));
+        if let Ok(readable) = serde_json::from_str::<Value>(config_json) {
+            state.insert("config".into(), readable);
+        }
+        for (name, store) in self.stores() {
+            store.save(&dir.join(format!("{name}.safetensors")), HashMap::new())?;
+        }
+        for (name, adam) in [
+            (FILES[5], &self.adam_critic),
+            (FILES[6], &self.adam_bc),
+            (FILES[7], &self.adam_policy),
+        ] {
+            adam.save(&dir.join(format!("{name}.safetensors")))?;
+        }
+        state.insert("updates".into(), Value::from(self.updates));
+        state.insert("bc_updates".into(), Value::from(self.bc_updates));
+        let path = dir.join("state.json");
+        let text = serde_json::to_string_pretty(&Value::Object(state))
+            .map_err(|e| invalid(format!("serializing the agent state: {e}")))?;
+        fs::write(&path, text).map_err(|source| LearnerError::Io { path, source })
+    }
+
+    /// Restores what [`AmCore::save`] wrote and returns the caller's f64 scalars named `scalars`
+    /// (read and checked before any tensor is touched).
+    /// The saved `algorithm` and `config_json` must equal `algorithm` and `config_json` (a
+    /// checkpoint continues exactly the run that wrote it; the configuration is compared as its
+    /// serialized text, so no float is re-parsed).
+    pub fn load(
+        &mut self,
+        dir: &Path,
+        algorithm: &str,
+        config_json: &str,
+        scalars: &[&str],
+    ) -> Result<Vec<f64>> {
+        let path = dir.join("state.json");
+        let text = fs::read_to_string(&path).map_err(|source| LearnerError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        let bad = |m: String| LearnerError::BadFile {
+            path: path.clone(),
+            message: m,
+        };
+        let state: Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        let state = state
+            .as_object()
+            .cloned()
+            .ok_or_else(|| bad("not a JSON object".into()))?;
+        let name = state.get("algorithm").and_then(Value::as_str).unwrap_or("");
+        if name != algorithm {
+            return Err(bad(format!("checkpoint of `{name}`, not `{algorithm}`")));
+        }
+        let saved = state
+            .get("config_json")
+            .and_then(Value::as_str)
+            .unwrap_or("");
+        if saved != config_json {
+            return Err(bad(format!(
+                "checkpoint configuration {saved} differs from this agent's {config_json}"
+            )));
+        }
+        let count = |key: &str| {
+            state
+                .get(key)
+                .and_then(Value::as_u64)
+                .ok_or_else(|| bad(format!("`{key}` is missing or not a count")))
+        };
+        let (updates, bc_updates) = (count("updates")?, count("bc_updates")?);
+        let values = scalars
+            .iter()
+            .map(|k| f64_from_json(&state, k).map_err(|e| bad(e.to_string())))
+            .collect::<Result<Vec<f64>>>()?;
+        for (name, store) in self.stores() {
+            store.load(&dir.join(format!("{name}.safetensors")))?;
+        }
+        self.adam_critic
+            .load(&dir.join(format!("{}.safetensors", FILES[5])))?;
+        self.adam_bc
+            .load(&dir.join(format!("{}.safetensors", FILES[6])))?;
+        self.adam_policy
+            .load(&dir.join(format!("{}.safetensors", FILES[7])))?;
+        self.updates = updates;
+        self.bc_updates = bc_updates;
+        Ok(values)
+    }
+}
+
+/// An f64 stored exactly in JSON (its bit pattern as a hex string next to the readable value).
+pub(crate) fn f64_to_json(x: f64) -> Value {
+    serde_json::json!({ "value": if x.is_finite() { Value::from(x) } else { Value::Null }, "bits": format!("{:016x}", x.to_bits()) })
+}
+
+pub(crate) fn f64_from_json(state: &serde_json::Map<String, Value>, key: &str) -> Result<f64> {
+    let bits = state
+        .get(key)
+        .and_then(|v| v.get("bits"))
+        .and_then(Value::as_str)
+        .ok_or_else(|| invalid(format!("agent state lacks `{key}`")))?;
+    u64::from_str_radix(bits, 16)
+        .map(f64::from_bits)
+        .map_err(|e| invalid(format!("agent state `{key}`: {e}")))
+}
+#[cfg(test)]
+pub(crate) mod testkit {
+    //! Test support: 2×2 Gaussian algebra and the one-state bandit of spec §7 (π_0 = N(μ_0, Σ_0)
+    //! learned by BC, Q(a) = −½(a−m)ᵀP(a−m)).
+    use candle_core::{DType, Device, Tensor};
+
+    use crate::algo::Metric;
+    use crate::algos::common::FixedCritic;
+    use crate::error::Result;
+    use crate::replay::Batch;
+    use crate::rng::{normal, RunRng};
+
+    pub type M2 = [[f64; 2]; 2];
+
+    pub fn inv(a: &M2) -> M2 {
+        let det = a[0][0] * a[1][1] - a[0][1] * a[1][0];
+        [
+            [a[1][1] / det, -a[0][1] / det],
+            [-a[1][0] / det, a[0][0] / det],
+        ]
+    }
+
+    pub fn mv(a: &M2, v: [f64; 2]) -> [f64; 2] {
+        [
+            a[0][0] * v[0] + a[0][1] * v[1],
+            a[1][0] * v[0] + a[1][1] * v[1],
+        ]
+    }
+
+    pub fn add(a: &M2, b: &M2, cb: f64) -> M2 {
+        let mut o = *a;
+        for i in 0..2 {
+            for j in 0..2 {
+                o[i][j] += cb * b[i][j];
+            }
+        }
+        o
+    }
+
+    /// The tilted Gaussian N(μ0, Σ0)·exp(c·Q): (mean, covariance).
+    pub fn tilt(mu0: [f64; 2], sigma0: &M2, m: [f64; 2], p: &M2, c: f64) -> ([f64; 2], M2) {
+        let s0i = inv(sigma0);
+        let lam = add(&s0i, p, c);
+        let cov = inv(&lam);
+        let r0 = mv(&s0i, mu0);
+        let r1 = mv(p, m);
+        let mean = mv(&cov, [r0[0] + c * r1[0], r0[1] + c * r1[1]]);
+        (mean, cov)
+    }
+
+    /// KL(N(μ1, Σ1) ‖ N(μ0, Σ0)) in 2-D.
+    pub fn kl_gauss(mu1: [f64; 2], s1: &M2, mu0: [f64; 2], s0: &M2) -> f64 {
+        let s0i = inv(s0);
+        let tr = s0i[0][0] * s1[0][0]
+            + s0i[0][1] * s1[1][0]
+            + s0i[1][0] * s1[0][1]
+            + s0i[1][1] * s1[1][1];
+        let d = [mu0[0] - mu1[0], mu0[1] - mu1[1]];
+        let q = d[0] * mv(&s0i, d)[0] + d[1] * mv(&s0i, d)[1];
+        let det = |a: &M2| a[0][0] * a[1][1] - a[0][1] * a[1][0];
+        0.5 * (tr - 2.0 + q + (det(s0) / det(s1)).ln())
+    }
+
+    /// Sample mean and covariance of rows of a [N, 2] tensor.
+    pub fn moments(x: &Tensor) -> ([f64; 2], M2) {
+        let v: Vec<f64> = x
+            .to_dtype(DType::F64)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let n = v.len() / 2;
+        let mut mean = [0.0; 2];
+        for r in 0..n {
+            mean[0] += v[2 * r] / n as f64;
+            mean[1] += v[2 * r + 1] / n as f64;
+        }
+        let mut cov = [[0.0; 2]; 2];
+        for r in 0..n {
+            let d = [v[2 * r] - mean[0], v[2 * r + 1] - mean[1]];
+            for i in 0..2 {
+                for j in 0..2 {
+                    cov[i][j] += d[i] * d[j] / n as f64;
+                }
+            }
+        }
+        (mean, cov)
+    }
+
+    /// A batch of the bandit: s = 0 (obs_dim 1), a ~ N(μ0, diag(sd0²)), r = 0, never terminal.
+    pub fn batch(rng: &mut RunRng, b: usize, mu0: [f64; 2], sd0: [f64; 2]) -> Result<Batch> {
+        let dev = Device::Cpu;
+        let z = normal(rng, (b, 2), DType::F32, &dev)?;
+        let scale = Tensor::new(&[sd0[0] as f32, sd0[1] as f32], &dev)?;
+        let shift = Tensor::new(&[mu0[0] as f32, mu0[1] as f32], &dev)?;
+        let a = z.broadcast_mul(&scale)?.broadcast_add(&shift)?;
+        let zeros1 = Tensor::zeros((b, 1), DType::F32, &dev)?;
+        let zeros = Tensor::zeros(b, DType::F32, &dev)?;
+        Ok(Batch {
+            observations: zeros1.clone(),
+            actions: a,
+            rewards: zeros.clone(),
+            next_observations: zeros1,
+            terminals: zeros.clone(),
+            truncations: zeros,
+        })
+    }
+
+    /// A random batch of the gyroscope's shapes (9-D observations, 2-D actions).
+    pub fn random_batch(rng: &mut RunRng, b: usize) -> Result<Batch> {
+        use crate::rng::uniform;
+        let dev = Device::Cpu;
+        let term: Vec<f32> = (0..b).map(|i| if i % 5 == 0 { 1.0 } else { 0.0 }).collect();
+        Ok(Batch {
+            observations: normal(rng, (b, 9), DType::F32, &dev)?,
+            actions: uniform(rng, -1.0, 1.0, (b, 2), DType::F32, &dev)?,
+            rewards: normal(rng, b, DType::F32, &dev)?,
+            next_observations: normal(rng, (b, 9), DType::F32, &dev)?,
+            terminals: Tensor::from_vec(term, b, &dev)?,
+            truncations: Tensor::zeros(b, DType::F32, &dev)?,
+        })
+    }
+
+    /// Every parameter of every store as bits, in order.
+    pub fn store_bits(core: &crate::algos::common::AmCore) -> Vec<(String, Vec<u32>)> {
+        core.stores()
+            .iter()
+            .flat_map(|(file, store)| {
+                store.snapshot().unwrap().into_iter().map(move |(n, t)| {
+                    let bits = t
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1::<f32>()
+                        .unwrap()
+                        .iter()
+                        .map(|x| x.to_bits())
+                        .collect();
+                    (format!("{file}/{n}"), bits)
+                })
+            })
+            .collect()
+    }
+
+    /// Everything of an agent a resume check compares: (name, bits).
+    pub type StateBits = Vec<(String, Vec<u32>)>;
+
+    /// Save → load → continue against continuing without the round trip: `make(seed)` builds an
+    /// agent, `state(agent)` returns everything comparable (parameters as bits, scalars).
+    pub fn check_resume<A: crate::algo::Algorithm>(
+        make: &dyn Fn(u64) -> A,
+        state: &dyn Fn(&A) -> StateBits,
+    ) {
+        let mut a = make(1);
+        let mut rng = crate::rng::seeded(7);
+        let mut data = crate::rng::seeded(8);
+        for _ in 0..3 {
+            let b = random_batch(&mut data, 16).unwrap();
+            a.update(&b, &mut rng).unwrap();
+        }
+        let dir = tempfile::tempdir().unwrap();
+        a.save(dir.path()).unwrap();
+        let mut b = make(99);
+        assert_ne!(state(&a), state(&b), "a fresh agent differs before loading");
+        b.load(dir.path()).unwrap();
+        assert_eq!(state(&a), state(&b), "state right after load");
+        let (mut rng_b, mut data_b) = (rng.clone(), data.clone());
+        for i in 0..3 {
+            let ba = random_batch(&mut data, 16).unwrap();
+            let bb = random_batch(&mut data_b, 16).unwrap();
+            let ma = a.update(&ba, &mut rng).unwrap();
+            let mb = b.update(&bb, &mut rng_b).unwrap();
+            assert_eq!(ma, mb, "telemetry of continued update {i}");
+        }
+        assert_eq!(state(&a), state(&b), "state after continuing");
+        let obs = vec![0.3f32; 4 * 9];
+        let (mut xa, mut xb) = (vec![0.0f32; 8], vec![0.0f32; 8]);
+        a.act(&obs, &mut xa, &mut rng, false).unwrap();
+        b.act(&obs, &mut xb, &mut rng_b, false).unwrap();
+        assert_eq!(xa, xb, "actions");
+        // a round trip of the continued agent is exact too, and reports missing files
+        let dir2 = tempfile::tempdir().unwrap();
+        assert!(b.load(dir2.path()).is_err(), "loading an empty directory");
+    }
+
+    /// The bandit of the tilting checks: π_0 = N(MU0, diag(SD0²)), Q(a) = −½(a − M)ᵀP(a − M).
+    pub const MU0: [f64; 2] = [-0.1, 0.1];
+    pub const SD0: [f64; 2] = [0.4, 0.3];
+    pub const M: [f64; 2] = [0.5, -0.4];
+    pub const P: M2 = [[6.0, 2.0], [2.0, 10.0]];
+
+    pub fn sigma0() -> M2 {
+        [[SD0[0] * SD0[0], 0.0], [0.0, SD0[1] * SD0[1]]]
+    }
+
+    /// Assignments of a bandit agent: s ∈ R¹ (always 0), K steps, velocity nets `width`×2, a
+    /// token critic (never used: the critic is fixed).
+    pub fn bandit_assignments(k: usize, width: usize) -> Vec<String> {
+        vec![
+            "obs_dim=1".into(),
+            format!("flow_steps={k}"),
+            format!("hidden={width}x2"),
+            "critic_hidden=8".into(),
+            "critics=1".into(),
+        ]
+    }
+
+    /// What the bandit checks drive: QAM and TRQAM alike.
+    pub trait BanditAgent {
+        fn bc(&mut self, b: &Batch, rng: &mut RunRng);
+        fn lr(&mut self, lr: f64);
+        fn sync(&mut self);
+        fn tune(&mut self, b: &Batch, g: FixedCritic<'_>, rng: &mut RunRng) -> Vec<Metric>;
+    }
+
+    macro_rules! bandit_agent {
+        ($t:ty) => {
+            impl BanditAgent for $t {
+                fn bc(&mut self, b: &Batch, rng: &mut RunRng) {
+                    self.bc_step(b, rng).unwrap();
+                }
+                fn lr(&mut self, lr: f64) {
+                    self.set_lr(lr).unwrap();
+                }
+                fn sync(&mut self) {
+                    self.sync_policy_from_bc().unwrap();
+                }
+                fn tune(&mut self, b: &Batch, g: FixedCritic<'_>, rng: &mut RunRng) -> Vec<Metric> {
+                    self.update_with_fixed_critic(b, g, rng).unwrap()
+                }
+            }
+        };
+    }
+    bandit_agent!(crate::algos::Qam);
+    bandit_agent!(crate::algos::Trqam);
+
+    /// BC pretraining on π_0 with a linearly decaying learning rate, then v_θ, v_0 ← v_ψ.
+    pub fn pretrain<A: BanditAgent>(a: &mut A, rng: &mut RunRng, steps: usize, b: usize, lr: f64) {
+        for i in 0..steps {
+            a.lr(lr * (1.0 - i as f64 / steps as f64) + 1e-6);
+            let batch = batch(rng, b, MU0, SD0).unwrap();
+            a.bc(&batch, rng);
+        }
+        a.sync();
+    }
+
+    /// Fine-tuning against the fixed quadratic critic; `decay` lowers the learning rate linearly
+    /// to 0. Returns each update's telemetry.
+    pub fn fine_tune<A: BanditAgent>(
+        a: &mut A,
+        rng: &mut RunRng,
+        steps: usize,
+        b: usize,
+        lr: f64,
+        decay: bool,
+    ) -> Vec<Vec<Metric>> {
+        let grad = quadratic_grad(M, P);
+        (0..steps)
+            .map(|i| {
+                let f = if decay {
+                    1.0 - i as f64 / steps as f64
+                } else {
+                    1.0
+                };
+                a.lr(lr * f + 1e-6);
+                let batch = batch(rng, b, MU0, SD0).unwrap();
+                a.tune(&batch, &grad, rng)
+            })
+            .collect()
+    }
+
+    /// Moments of the K-step ODE samples (unclipped) of a velocity net at s = 0.
+    pub fn ode_moments(net: &crate::nn::Mlp, k: usize, n: usize, seed: u64) -> ([f64; 2], M2) {
+        let dev = Device::Cpu;
+        let s = Tensor::zeros((n, 1), DType::F32, &dev).unwrap();
+        let x0 = normal(&mut crate::rng::seeded(seed), (n, 2), DType::F32, &dev).unwrap();
+        moments(&crate::flow::ode_integrate(&net.detached(), &s, &x0, k).unwrap())
+    }
+
+    pub fn metric(m: &[Metric], key: &str) -> f64 {
+        m.iter()
+            .find(|(k, _)| k == key)
+            .unwrap_or_else(|| panic!("no metric {key}"))
+            .1
+    }
+
+    /// ∇_a Q for Q(a) = −½(a−m)ᵀP(a−m): −(a − m)P (P symmetric), rows [B, 2].
+    pub fn quadratic_grad(m: [f64; 2], p: M2) -> impl Fn(&Tensor, &Tensor) -> Result<Tensor> {
+        move |_s: &Tensor, a: &Tensor| {
+            let dev = a.device();
+            let pm =
+                Tensor::new(&[[p[0][0], p[0][1]], [p[1][0], p[1][1]]], dev)?.to_dtype(a.dtype())?;
+            let mt = Tensor::new(&[m[0], m[1]], dev)?.to_dtype(a.dtype())?;
+            Ok(a.broadcast_sub(&mt)?.matmul(&pm)?.neg()?)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::testkit::*;
+    use super::*;
+    use crate::rng::{seeded, uniform};
+
+    fn vec_f64(t: &Tensor) -> Vec<f64> {
+        t.to_dtype(DType::F64)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()
+    }
+
+    fn t64(v: Vec<f64>, shape: &[usize]) -> Tensor {
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    }
+
+    fn close(a: &[f64], b: &[f64], tol: f64, what: &str) {
+        assert_eq!(a.len(), b.len(), "{what}: lengths");
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            let scale = 1.0f64.max(x.abs()).max(y.abs());
+            assert!((x - y).abs() <= tol * scale, "{what}[{i}]: {x} vs {y}");
+        }
+    }
+
+    /// An f64 flow on [s; x; τ] with `hidden` widths (empty: linear, v = x·W_x + s·W_s + τ·w + b).
+    fn flow64(obs: usize, hidden: &[usize], ln: bool, seed: u64) -> (ParamStore, FlowPolicy) {
+        let mut store = ParamStore::new(DType::F64, &Device::Cpu).unwrap();
+        let cfg = FlowConfig {
+            obs_dim: obs,
+            act_dim: 2,
+            hidden: hidden.to_vec(),
+            layer_norm: ln,
+            steps: 4,
+            ..FlowConfig::default()
+        };
+        let p = FlowPolicy::new(&mut store, "v", &cfg, &mut seeded(seed)).unwrap();
+        (store, p)
+    }
+
+    /// Sets a linear flow's weight [obs + 3, 2] and bias so that v(s, x, τ) = A x + w τ + b
+    /// (column form; the layer computes x·W, so W_x = Aᵀ) and s has no effect.
+    fn set_linear(store: &ParamStore, obs: usize, a: &M2, w: [f64; 2], b: [f64; 2]) {
+        let mut wt = vec![0.0; (obs + 3) * 2];
+        for i in 0..2 {
+            for j in 0..2 {
+                // row obs + i (input x_i), column j (output v_j): A[j][i]
+                wt[(obs + i) * 2 + j] = a[j][i];
+            }
+        }
+        wt[(obs + 2) * 2] = w[0];
+        wt[(obs + 2) * 2 + 1] = w[1];
+        store
+            .get("v.0.weight")
+            .unwrap()
+            .set(&t64(wt, &[obs + 3, 2]))
+            .unwrap();
+        store
+            .get("v.0.bias")
+            .unwrap()
+            .set(&t64(b.to_vec(), &[2]))
+            .unwrap();
+    }
+
+    fn mm(a: &M2, b: &M2) -> M2 {
+        let mut o = [[0.0; 2]; 2];
+        for i in 0..2 {
+            for j in 0..2 {
+                o[i][j] = a[i][0] * b[0][j] + a[i][1] * b[1][j];
+            }
+        }
+        o
+    }
+
+    fn tr(a: &M2) -> M2 {
+        [[a[0][0], a[1][0]], [a[0][1], a[1][1]]]
+    }
+
+    /// Spec §7: for v_0(x, τ) = A x + c the lean adjoint has a closed form. J_k = 2A − I/(τ_k + h)
+    /// for every x, so ã_k = Π_{j=k}^{K−1}(I + hJ_jᵀ)ã_K, and with A = V·diag(α)·V⁻¹ (not
+    /// symmetric, so a transposition error shows) I + hJ_jᵀ = V⁻ᵀ·diag(j/(j+1) + 2hα)·Vᵀ, giving
+    /// ã_k = V⁻ᵀ·diag(Π_j (j/(j+1) + 2hα_i))·Vᵀ·ã_K.
+    #[test]
+    fn lean_adjoint_matches_the_closed_form_for_a_linear_reference() {
+        let v: M2 = [[1.0, 0.5], [-0.3, 1.0]];
+        let alpha = [0.7, -1.3];
+        let a = mm(&mm(&v, &[[alpha[0], 0.0], [0.0, alpha[1]]]), &inv(&v));
+        assert!((a[0][1] - a[1][0]).abs() > 0.1, "A must not be symmetric");
+        let (store, p) = flow64(3, &[], false, 1);
+        set_linear(&store, 3, &a, [0.4, -0.2], [0.1, 0.3]);
+        let steps = 8;
+        let h = 1.0 / steps as f64;
+        let b = 5;
+        let mut rng = seeded(2);
+        let s = normal(&mut rng, (b, 3), DType::F64, &Device::Cpu).unwrap();
+        // the states do not matter for a linear field; random ones prove it
+        let xs: Vec<Tensor> = (0..steps)
+            .map(|_| normal(&mut rng, (b, 2), DType::F64, &Device::Cpu).unwrap())
+            .collect();
+        let a_k = normal(&mut rng, (b, 2), DType::F64, &Device::Cpu).unwrap();
+        let adj = lean_adjoint(&p.net().detached(), &s, &xs, &a_k).unwrap();
+        assert_eq!(adj.len(), steps);
+        let terminal = vec_f64(&a_k);
+        let closed = |k: usize, mat: &M2| -> Vec<f64> {
+            // V⁻ᵀ diag(Π) Vᵀ for the eigen-decomposition of `mat`'s transpose partner
+            let _ = mat;
+            let prod: Vec<f64> = (0..2)
+                .map(|i| {
+                    (k..steps)
+                        .map(|j| j as f64 / (j + 1) as f64 + 2.0 * h * alpha[i])
+                        .product()
+                })
+                .collect();
+            let m = mm(
+                &mm(&tr(&inv(&v)), &[[prod[0], 0.0], [0.0, prod[1]]]),
+                &tr(&v),
+            );
+            (0..b)
+                .flat_map(|r| mv(&m, [terminal[2 * r], terminal[2 * r + 1]]))
+                .collect()
+        };
+        for (k, ak) in adj.iter().enumerate() {
+            close(&vec_f64(ak), &closed(k, &a), 1e-12, &format!("ã_{k}"));
+        }
+        // The check can fail: the product with A in place of Aᵀ is far off.
+        let prod: Vec<f64> = (0..2)
+            .map(|i| {
+                (0..steps)
+                    .map(|j| j as f64 / (j + 1) as f64 + 2.0 * h * alpha[i])
+                    .product()
+            })
+            .collect();
+        let wrong = mm(&mm(&v, &[[prod[0], 0.0], [0.0, prod[1]]]), &inv(&v));
+        let w: Vec<f64> = (0..b)
+            .flat_map(|r| mv(&wrong, [terminal[2 * r], terminal[2 * r + 1]]))
+            .collect();
+        let err = vec_f64(&adj[0])
+            .iter()
+            .zip(&w)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max);
+        assert!(err > 1e-3, "A vs Aᵀ must be distinguishable, diff {err}");
+    }
+
+    /// ⟨c, f(x)⟩ central differences in x for f: [B, 2] → [B, 2] or [B].
+    fn fd<F: Fn(&Tensor) -> Tensor>(f: F, x: &Tensor, c: Option<&Tensor>) -> Vec<f64> {
+        let xv = vec_f64(x);
+        let eps = 1e-6;
+        let obj = |v: Vec<f64>| -> f64 {
+            let y = f(&t64(v, x.dims()));
+            let y = match c {
+                Some(c) => y.mul(c).unwrap(),
+                None => y,
+            };
+            y.sum_all().unwrap().to_scalar::<f64>().unwrap()
+        };
+        (0..xv.len())
+            .map(|i| {
+                let mut p = xv.clone();
+                p[i] += eps;
+                let mut m = xv.clone();
+                m[i] -= eps;
+                (obj(p) - obj(m)) / (2.0 * eps)
+            })
+            .collect()
+    }
+
+    /// Spec §7 gradients: the adjoint's VJP through v_0, the whole K-step adjoint along a base
+    /// trajectory, and ∇_a mean_e Q̄_e(s, clip a), each against central differences in f64.
+    #[test]
+    fn vjps_match_finite_differences() {
+        let dev = Device::Cpu;
+        for ln in [false, true] {
+            let (store, p) = flow64(3, &[16, 16], ln, 3);
+            let mut rng = seeded(4);
+            for (name, var) in store.iter() {
+                if name.contains("ln_") {
+                    let n = normal(&mut rng, var.dims(), DType::F64, &dev).unwrap();
+                    var.set(&(var.as_tensor() + (n * 0.3).unwrap()).unwrap())
+                        .unwrap();
+                }
+            }
+            let w = p.net().detached();
+            let b = 4;
+            let s = normal(&mut rng, (b, 3), DType::F64, &dev).unwrap();
+            let x = normal(&mut rng, (b, 2), DType::F64, &dev).unwrap();
+            let a = normal(&mut rng, (b, 2), DType::F64, &dev).unwrap();
+            let t = 0.35;
+            let got = vec_f64(&adjoint_vjp(&w, &s, &x, t, &a).unwrap());
+            let f = |xx: &Tensor| {
+                let col = time_column(t, b, DType::F64, &dev).unwrap();
+                (velocity(&w, &s, xx, &col).unwrap() * 2.0)
+                    .unwrap()
+                    .sub(&(xx / t).unwrap())
+                    .unwrap()
+            };
+            close(
+                &got,
+                &fd(f, &x, Some(&a)),
+                1e-7,
+                &format!("J(x)ᵀa (ln {ln})"),
+            );
+
+            // Along the base map Φ_k(x) = x + h(2v_0(x, τ_k + h) − x/(τ_k + h)) the lean adjoint
+            // is the exact gradient of ⟨ã_K, Φ_{K−1}∘…∘Φ_0(x_0)⟩.
+            let steps = 5;
+            let h = 1.0 / steps as f64;
+            let phi = |k: usize, xx: &Tensor| -> Tensor {
+                let tk = k as f64 * h + h;
+                let col = time_column(tk, b, DType::F64, &dev).unwrap();
+                let drift = (velocity(&w, &s, xx, &col).unwrap() * 2.0)
+                    .unwrap()
+                    .sub(&(xx / tk).unwrap())
+                    .unwrap();
+                (xx + (drift * h).unwrap()).unwrap()
+            };
+            let mut xs = vec![x.clone()];
+            for k in 0..steps - 1 {
+                let next = phi(k, xs.last().unwrap());
+                xs.push(next);
+            }
+            let adj = lean_adjoint(&w, &s, &xs, &a).unwrap();
+            let chain = |x0: &Tensor| {
+                let mut y = x0.clone();
+                for k in 0..steps {
+                    y = phi(k, &y);
+                }
+                y
+            };
+            close(
+                &vec_f64(&adj[0]),
+                &fd(chain, &x, Some(&a)),
+                1e-7,
+                &format!("ã_0 along the base map (ln {ln})"),
+            );
+        }
+
+        // The critic's action gradient, an ensemble of 3 with LayerNorm; the clip zeroes the
+        // gradient of out-of-range components.
+        let mut store = ParamStore::new(DType::F64, &dev).unwrap();
+        let mut rng = seeded(5);
+        let q = Mlp::new_ensemble(
+            &mut store,
+            "q",
+            &MlpConfig::new(5, &[16, 16], 1).with_layer_norm(true),
+            3,
+            &mut rng,
+        )
+        .unwrap();
+        let s = normal(&mut rng, (4, 3), DType::F64, &dev).unwrap();
+        let x = t64(vec![0.3, -0.5, 1.3, 0.2, -0.9, -1.7, 0.05, 0.95], &[4, 2]);
+        let w = q.detached();
+        let (g, value) = critic_action_grad(&w, &s, &x).unwrap();
+        let f = |xx: &Tensor| {
+            let a = xx.clamp(-1.0, 1.0).unwrap();
+            w.forward_cat(&[&s, &a]).unwrap().mean(0).unwrap()
+        };
+        let expect = fd(f, &x, None);
+        close(&vec_f64(&g), &expect, 1e-7, "∇_a mean_e Q_e(s, clip a)");
+        let gv = vec_f64(&g);
+        assert!(
+            gv[2] == 0.0 && gv[5] == 0.0 && gv[0] != 0.0,
+            "clip mask: {gv:?}"
+        );
+        close(
+            &vec_f64(&value),
+            &vec_f64(&f(&x).squeeze(1).unwrap()),
+            1e-12,
+            "mean Q",
+        );
+    }
+
+    /// Spec §7 KL, per sample: D̂ equals Σ_k KL(N(m_θ, g_k²hI) ‖ N(m_0, g_k²hI)) of the
+    /// discretized transitions out of the visited X_k (means computed in full, x/(τ+h) terms
+    /// included), averaged over the batch; L_AM equals its definition row by row.
+    #[test]
+    fn kl_estimate_is_the_gaussian_transition_kl() {
+        let dev = Device::Cpu;
+        let (_s1, theta) = flow64(1, &[16], false, 6);
+        let (_s2, v0) = flow64(1, &[16], false, 7);
+        let (tw, vw) = (theta.net().detached(), v0.net().detached());
+        let steps = 6;
+        let b = 7;
+        let h = 1.0 / steps as f64;
+        let mut rng = seeded(8);
+        let s = normal(&mut rng, (b, 1), DType::F64, &dev).unwrap();
+        let x0 = normal(&mut rng, (b, 2), DType::F64, &dev).unwrap();
+        let noise = normal(&mut rng, (steps - 1, b, 2), DType::F64, &dev).unwrap();
+        let roll = controlled_rollout(&tw, &vw, &s, &x0, &noise, steps).unwrap();
+        let adj: Vec<Tensor> = (0..steps)
+            .map(|_| normal(&mut rng, (b, 2), DType::F64, &dev).unwrap())
+            .collect();
+        let sigma_scale = 0.7;
+        let terms = adjoint_matching(&tw, &vw, &s, &roll.xs, &adj, sigma_scale, 0.0).unwrap();
+        let (mut kl, mut am) = (0.0, 0.0);
+        for (k, (x, a_k)) in roll.xs.iter().zip(&adj).enumerate() {
+            let tau = k as f64 * h;
+            let col = time_column(tau, b, DType::F64, &dev).unwrap();
+            let mean = |w: &MlpWeights| {
+                let v = velocity(w, &s, x, &col).unwrap();
+                let drift = (v * 2.0).unwrap().sub(&(x / (tau + h)).unwrap()).unwrap();
+                vec_f64(&(x + (drift * h).unwrap()).unwrap())
+            };
+            let (mt, m0) = (mean(&tw), mean(&vw));
+            let g2h = memoryless_g(k, steps).powi(2) * h;
+            let vt = vec_f64(&velocity(&tw, &s, x, &col).unwrap());
+            let vb = vec_f64(&velocity(&vw, &s, x, &col).unwrap());
+            let ak = vec_f64(a_k);
+            let sig = memoryless_g(k, steps) * sigma_scale;
+            for i in 0..2 * b {
+                kl += (mt[i] - m0[i]).powi(2) / (2.0 * g2h) / b as f64;
+                am += (2.0 * (vt[i] - vb[i]) / sig + sig * ak[i]).powi(2) / b as f64;
+            }
+        }
+        assert!(kl > 1e-3, "the two fields must differ");
+        assert!(
+            (terms.kl - kl).abs() <= 1e-10 * kl,
+            "D̂ {} vs Gaussian KL {kl}",
+            terms.kl
+        );
+        assert!(
+            (terms.am_loss - am).abs() <= 1e-10 * am,
+            "L_AM {} vs {am}",
+            terms.am_loss
+        );
+        // with the penalty the loss is L_AM + λ·D̂
+        let pen = adjoint_matching(&tw, &vw, &s, &roll.xs, &adj, sigma_scale, 2.5).unwrap();
+        let l = pen.loss.to_scalar::<f64>().unwrap();
+        assert!((l - (am + 2.5 * kl)).abs() <= 1e-10 * l);
+    }
+
+    /// Spec §7 KL, in expectation: with affine v_θ and v_0 every X_k of the controlled rollout is
+    /// Gaussian with a mean and covariance propagated exactly
+    /// (m_{k+1} = M_k m_k + 2h(w_θτ_k + b_θ), C_{k+1} = M_k C_k M_kᵀ + g_k²h I,
+    /// M_k = k/(k+1)·I + 2hA_θ), so E[D̂] = Σ_k (2h/g_k²)(‖D m_k + e_k‖² + tr(D C_k Dᵀ)) with
+    /// D = A_θ − A_0, e_k = (w_θ − w_0)τ_k + b_θ − b_0. The batch mean of D̂, the covariance of
+    /// X_{K−1} (the noise scale) and the mean of X_K (the deterministic base step) match it.
+    #[test]
+    fn rollout_and_kl_match_the_gaussian_propagation_for_affine_fields() {
+        let dev = Device::Cpu;
+        let (st, theta) = flow64(1, &[], false, 9);
+        let (s0, v0) = flow64(1, &[], false, 10);
+        let at: M2 = [[-0.4, 0.3], [0.1, 0.2]];
+        let a0: M2 = [[-0.1, 0.0], [0.2, -0.3]];
+        let (wt, bt) = ([0.5, -0.3], [0.2, 0.1]);
+        let (w0, b0) = ([0.1, 0.2], [-0.1, 0.3]);
+        set_linear(&st, 1, &at, wt, bt);
+        set_linear(&s0, 1, &a0, w0, b0);
+        let steps = 5;
+        let h = 1.0 / steps as f64;
+        let b = 40_000;
+        let mut rng = seeded(11);
+        let s = uniform(&mut rng, -1.0, 1.0, (b, 1), DType::F64, &dev).unwrap();
+        let x0 = normal(&mut rng, (b, 2), DType::F64, &dev).unwrap();
+        let noise = normal(&mut rng, (steps - 1, b, 2), DType::F64, &dev).unwrap();
+        let (tw, vw) = (theta.net().detached(), v0.net().detached());
+        let roll = controlled_rollout(&tw, &vw, &s, &x0, &noise, steps).unwrap();
+        let zeros: Vec<Tensor> = roll.xs.iter().map(|x| x.zeros_like().unwrap()).collect();
+        let kl_mc = adjoint_matching(&tw, &vw, &s, &roll.xs, &zeros, 1.0, 0.0)
+            .unwrap()
+            .kl;
+        let d = add(&at, &a0, -1.0);
+        let (mut m, mut c) = ([0.0, 0.0], [[1.0, 0.0], [0.0, 1.0]]);
+        let mut kl = 0.0;
+        for k in 0..steps {
+            let tau = k as f64 * h;
+            let g2 = memoryless_g(k, steps).powi(2);
+            let e = [
+                (wt[0] - w0[0]) * tau + bt[0] - b0[0],
+                (wt[1] - w0[1]) * tau + bt[1] - b0[1],
+            ];
+            let dm = mv(&d, m);
+            let r = [dm[0] + e[0], dm[1] + e[1]];
+            let dcd = mm(&mm(&d, &c), &tr(&d));
+            kl += 2.0 * h / g2 * (r[0] * r[0] + r[1] * r[1] + dcd[0][0] + dcd[1][1]);
+            if k + 1 < steps {
+                let mk = add(
+                    &[
+                        [k as f64 / (k + 1) as f64, 0.0],
+                        [0.0, k as f64 / (k + 1) as f64],
+                    ],
+                    &at,
+                    2.0 * h,
+                );
+                let mm_ = mv(&mk, m);
+                m = [
+                    mm_[0] + 2.0 * h * (wt[0] * tau + bt[0]),
+                    mm_[1] + 2.0 * h * (wt[1] * tau + bt[1]),
+                ];
+                c = add(
+                    &mm(&mm(&mk, &c), &tr(&mk)),
+                    &[[1.0, 0.0], [0.0, 1.0]],
+                    g2 * h,
+                );
+            }
+        }
+        assert!(
+            (kl_mc / kl - 1.0).abs() < 0.02,
+            "MC D̂ {kl_mc} vs closed form {kl}"
+        );
+        let (mx, cx) = moments(&roll.xs[steps - 1]);
+        for i in 0..2 {
+            assert!(
+                (mx[i] - m[i]).abs() < 0.02,
+                "mean of X_(K−1) {mx:?} vs {m:?}"
+            );
+            for j in 0..2 {
+                assert!(
+                    (cx[i][j] - c[i][j]).abs() < 0.03 * c[i][i].max(c[j][j]),
+                    "cov {cx:?} vs {c:?}"
+                );
+            }
+        }
+        let tau = (steps - 1) as f64 * h;
+        let mk = add(&[[1.0, 0.0], [0.0, 1.0]], &a0, h);
+        let mt = mv(&mk, m);
+        let mt = [
+            mt[0] + h * (w0[0] * tau + b0[0]),
+            mt[1] + h * (w0[1] * tau + b0[1]),
+        ];
+        let (mterm, _) = moments(&roll.terminal);
+        for i in 0..2 {
+            assert!(
+                (mterm[i] - mt[i]).abs() < 0.02,
+                "mean of X_K {mterm:?} vs {mt:?}"
+            );
+        }
+    }
+
+    #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
+    #[serde(default)]
+    struct Outer {
+        #[serde(flatten)]
+        am: AmConfig,
+        extra: f64,
+    }
+
+    #[test]
+    fn key_value_configuration() {
+        let mut c = Outer::default();
+        set_config_field(&mut c, "lr", "1e-3").unwrap();
+        set_config_field(&mut c, "hidden", "64x2").unwrap();
+        set_config_field(&mut c, "critic_hidden", "32,16").unwrap();
+        set_config_field(&mut c, "aggregate", "min").unwrap();
+        set_config_field(&mut c, "critic_layer_norm", "false").unwrap();
+        set_config_field(&mut c, "flow_steps", "4").unwrap();
+        set_config_field(&mut c, "extra", "2").unwrap();
+        apply_assignments(&mut c, ["rho = 0.25", "activation=relu"]).unwrap();
+        assert_eq!(c.am.lr, 1e-3);
+        assert_eq!(c.am.hidden, vec![64, 64]);
+        assert_eq!(c.am.critic_hidden, vec![32, 16]);
+        assert_eq!(c.am.aggregate, Aggregate::Min);
+        assert!(!c.am.critic_layer_norm);
+        assert_eq!((c.am.flow_steps, c.extra, c.am.rho), (4, 2.0, 0.25));
+        assert_eq!(c.am.activation, Activation::Relu);
+        let e = set_config_field(&mut c, "lrr", "1")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("unknown configuration key `lrr`") && e.contains("lr,"),
+            "{e}"
+        );
+        for (k, v) in [
+            ("lr", "fast"),
+            ("flow_steps", "2.5"),
+            ("flow_steps", "-1"),
+            ("aggregate", "max"),
+            ("critic_layer_norm", "yes"),
+            ("hidden", "64xq"),
+            ("lr", "nan"),
+        ] {
+            let before = c.clone();
+            let e = set_config_field(&mut c, k, v).unwrap_err().to_string();
+            assert!(e.contains(k) && e.contains(v), "{k}={v}: {e}");
+            assert_eq!(
+                c, before,
+                "a failed assignment leaves the configuration alone"
+            );
+        }
+        assert!(apply_assignments(&mut c, ["lr"]).is_err());
+        let j = serde_json::to_string(&c).unwrap();
+        assert_eq!(config_from_json::<Outer>(&j).unwrap(), c);
+        assert!(config_from_json::<Outer>(r#"{"lr": 0.1, "bogus": 1}"#).is_err());
+        assert_eq!(
+            config_from_json::<Outer>(r#"{"lr": 0.5}"#).unwrap().am.lr,
+            0.5
+        );
+    }
+}

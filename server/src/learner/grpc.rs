@@ -1,0 +1,253 @@
+//! `gyro.learner.v1.Learner` over gRPC, on the [`Manager`]. The wire contract (fields, errors,
+//! stream semantics) is documented in `proto/proto/gyro/learner/v1/learner.proto`.
+
+use std::pin::Pin;
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Duration;
+
+use gyro_proto::learner::v1 as pb;
+use gyro_proto::learner::v1::learner_server::Learner;
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status};
+
+use super::auth::Token;
+use super::manager::{ApiError, Manager, RunView, WatchItem};
+use super::spec::RunSpec;
+use super::store::{Status as RunStatus, StoredEvent};
+
+/// How long StopRun waits for a running run to stop.
+pub const STOP_WAIT: Duration = Duration::from_secs(10);
+
+#[derive(Clone)]
+pub struct LearnerService {
+    manager: Arc<Manager>,
+    token: Token,
+}
+
+impl LearnerService {
+    pub fn new(manager: Arc<Manager>, token: Token) -> LearnerService {
+        LearnerService { manager, token }
+    }
+
+    fn count(&self) {
+        self.manager
+            .counters
+            .grpc_requests
+            .fetch_add(1, Ordering::Relaxed);
+    }
+
+    fn authorize<T>(&self, request: &Request<T>) -> Result<(), Status> {
+        let header = request
+            .metadata()
+            .get("authorization")
+            .map(|v| v.to_str().unwrap_or("\u{0}"));
+        self.token.check(header).map_err(|e| {
+            self.manager
+                .counters
+                .rejected_requests
+                .fetch_add(1, Ordering::Relaxed);
+            status(e)
+        })
+    }
+
+    async fn blocking<T, F>(&self, f: F) -> Result<T, Status>
+    where
+        T: Send + 'static,
+        F: FnOnce(&Manager) -> Result<T, ApiError> + Send + 'static,
+    {
+        let m = self.manager.clone();
+        tokio::task::spawn_blocking(move || f(&m))
+            .await
+            .map_err(|e| Status::internal(format!("the call failed: {e}")))?
+            .map_err(|e| {
+                if !matches!(e, ApiError::Internal(_)) {
+                    self.manager
+                        .counters
+                        .rejected_requests
+                        .fetch_add(1, Ordering::Relaxed);
+                }
+                status(e)
+            })
+    }
+}
+
+pub fn status(e: ApiError) -> Status {
+    match e {
+        ApiError::Invalid(m) => Status::invalid_argument(m),
+        ApiError::NotFound(m) => Status::not_found(m),
+        ApiError::Conflict(m) => Status::failed_precondition(m),
+        ApiError::Unauthenticated(m) => Status::unauthenticated(m),
+        ApiError::Unavailable(m) => Status::unavailable(m),
+        ApiError::Internal(m) => Status::internal(m),
+    }
+}
+
+fn spec_from_pb(s: pb::RunSpec) -> RunSpec {
+    RunSpec {
+        algo: s.algo,
+        dataset: Some(s.dataset).filter(|d| !d.trim().is_empty()),
+        offline_steps: s.offline_steps,
+        online_steps: s.online_steps,
+        seed: s.seed,
+        settings: s.settings.into_iter().collect(),
+    }
+}
+
+fn spec_to_pb(s: &RunSpec) -> pb::RunSpec {
+    pb::RunSpec {
+        algo: s.algo.clone(),
+        dataset: s.dataset.clone().unwrap_or_default(),
+        offline_steps: s.offline_steps,
+        online_steps: s.online_steps,
+        seed: s.seed,
+        settings: s.settings.clone().into_iter().collect(),
+    }
+}
+
+fn status_to_pb(s: RunStatus) -> pb::RunStatus {
+    match s {
+        RunStatus::Queued => pb::RunStatus::Queued,
+        RunStatus::Running => pb::RunStatus::Running,
+        RunStatus::Finished => pb::RunStatus::Finished,
+        RunStatus::Failed => pb::RunStatus::Failed,
+        RunStatus::Stopped => pb::RunStatus::Stopped,
+    }
+}
+
+pub fn run_to_pb(v: &RunView) -> pb::Run {
+    let r = &v.row;
+    pb::Run {
+        id: r.id.clone(),
+        spec: Some(spec_to_pb(&r.spec)),
+        status: status_to_pb(r.status) as i32,
+        created_unix_ms: r.created_unix_ms,
+        updated_unix_ms: r.updated_unix_ms,
+        error: r.error.clone().unwrap_or_default(),
+        step: r.step,
+        total_steps: r.total_steps,
+        last_seq: r.last_seq,
+        resumes: r.resumes,
+        stop_requested: v.stop_requested,
+        final_success_rate: r.final_success_rate,
+    }
+}
+
+fn event_to_pb(e: StoredEvent) -> pb::MetricEvent {
+    pb::MetricEvent {
+        seq: e.seq,
+        key: e.key,
+        value: e.value.unwrap_or(f64::NAN),
+        step: e.step,
+        time: e.time,
+    }
+}
+
+type WatchStream = Pin<Box<dyn Stream<Item = Result<pb::WatchRunResponse, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Learner for LearnerService {
+    async fn start_run(
+        &self,
+        request: Request<pb::StartRunRequest>,
+    ) -> Result<Response<pb::Run>, Status> {
+        self.count();
+        self.authorize(&request)?;
+        let spec = request
+            .into_inner()
+            .spec
+            .ok_or_else(|| Status::invalid_argument("StartRunRequest.spec is required"))?;
+        let spec = spec_from_pb(spec);
+        let run = self.blocking(move |m| m.start(&spec)).await?;
+        Ok(Response::new(run_to_pb(&run)))
+    }
+
+    async fn stop_run(
+        &self,
+        request: Request<pb::StopRunRequest>,
+    ) -> Result<Response<pb::Run>, Status> {
+        self.count();
+        self.authorize(&request)?;
+        let id = request.into_inner().id;
+        let run_id = id.clone();
+        let run = self.blocking(move |m| m.stop(&run_id)).await?;
+        let run = if run.row.status.is_terminal() {
+            run
+        } else {
+            self.manager
+                .wait_settled(&id, STOP_WAIT)
+                .await
+                .map_err(status)?
+        };
+        Ok(Response::new(run_to_pb(&run)))
+    }
+
+    async fn get_run(
+        &self,
+        request: Request<pb::GetRunRequest>,
+    ) -> Result<Response<pb::Run>, Status> {
+        self.count();
+        let id = request.into_inner().id;
+        let run = self.blocking(move |m| m.get(&id)).await?;
+        Ok(Response::new(run_to_pb(&run)))
+    }
+
+    async fn list_runs(
+        &self,
+        _request: Request<pb::ListRunsRequest>,
+    ) -> Result<Response<pb::ListRunsResponse>, Status> {
+        self.count();
+        let runs = self.blocking(|m| m.list()).await?;
+        Ok(Response::new(pb::ListRunsResponse {
+            runs: runs.iter().map(run_to_pb).collect(),
+        }))
+    }
+
+    type WatchRunStream = WatchStream;
+
+    async fn watch_run(
+        &self,
+        request: Request<pb::WatchRunRequest>,
+    ) -> Result<Response<Self::WatchRunStream>, Status> {
+        self.count();
+        let req = request.into_inner();
+        let rx = self
+            .manager
+            .watch(&req.id, req.after_seq, req.keys, req.follow)
+            .map_err(status)?;
+        let stream = ReceiverStream::new(rx).map(|item| {
+            Ok(pb::WatchRunResponse {
+                item: Some(match item {
+                    WatchItem::Event(e) => pb::watch_run_response::Item::Event(event_to_pb(e)),
+                    WatchItem::Run(v) => pb::watch_run_response::Item::Run(run_to_pb(&v)),
+                }),
+            })
+        });
+        Ok(Response::new(Box::pin(stream)))
+    }
+
+    async fn get_policy(
+        &self,
+        request: Request<pb::GetPolicyRequest>,
+    ) -> Result<Response<pb::Policy>, Status> {
+        self.count();
+        let req = request.into_inner();
+        let id = req.id.clone();
+        let p = self
+            .blocking(move |m| m.policy(&id, req.if_newer_than))
+            .await?;
+        Ok(Response::new(pb::Policy {
+            run_id: req.id,
+            algo: p.algo,
+            algo_config_json: p.algo_config_json,
+            version: p.version,
+            files: p
+                .files
+                .into_iter()
+                .map(|(name, content)| pb::PolicyFile { name, content })
+                .collect(),
+            unchanged: p.unchanged,
+        }))
+    }
+}

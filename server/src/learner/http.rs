@@ -1,0 +1,582 @@
+//! The HTTP face of the learner (axum, same process as the gRPC service): the JSON mirror of
+//! `gyro.learner.v1.Learner`, Server-Sent Events, Prometheus metrics, health, and the dashboard.
+//!
+//! | route | what |
+//! |---|---|
+//! | `GET /` | the dashboard (one self-contained HTML page) |
+//! | `GET /healthz` | `{"status":"ok"}` (503 while shutting down) |
+//! | `GET /metrics` | Prometheus text format: server counters, each run's step and the newest value of each of its metric keys |
+//! | `GET /api/runs` | `{"runs":[RUN…]}`, newest first |
+//! | `POST /api/runs` | body: a run spec (JSON) → 201 and the RUN |
+//! | `GET /api/runs/{id}` | the RUN |
+//! | `POST /api/runs/{id}/stop` | stops it (waits up to 10 s) → the RUN |
+//! | `GET /api/runs/{id}/metrics?key=K[,K…]&after=SEQ&limit=N` | `{"run":ID,"events":[EVENT…]}` |
+//! | `GET /api/runs/{id}/events?after=SEQ&key=K[,K…]` | SSE: `run` events (the RUN, first, on every status change and last), `metric` events (an EVENT, SSE id = its sequence number; `Last-Event-ID` resumes after it), then `end` once the run is finished, failed or stopped |
+//!
+//! RUN = `{"id","spec":{"algo","dataset","offline_steps","online_steps","seed","settings"},
+//! "status","created_unix_ms","updated_unix_ms","error","step","total_steps","last_seq",
+//! "resumes","stop_requested","final_success_rate"}`; EVENT = `{"seq","key","value","step","time"}`
+//! (`value` null when not a number).
+//!
+//! Errors are JSON `{"error": MESSAGE, "code": CODE}`: 400 `invalid_argument` (malformed JSON, an
+//! invalid spec, a bad query), 401 `unauthenticated` (a token is configured and a POST lacks
+//! `Authorization: Bearer TOKEN`), 403 `forbidden` (a POST from another origin: browsers send
+//! `Origin`, and pages elsewhere must not drive this server), 404 `not_found`, 409
+//! `failed_precondition` (stopping a finished run), 413 (body over 1 MiB), 415 (a spec that is
+//! not `application/json`), 503 `unavailable`.
+
+use std::convert::Infallible;
+use std::fmt::Write as _;
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::body::Bytes;
+use axum::extract::rejection::{BytesRejection, PathRejection, QueryRejection};
+use axum::extract::{DefaultBodyLimit, FromRequestParts, Path, Query, Request, State};
+use axum::http::request::Parts;
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{Html, IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use serde::Deserialize;
+use serde_json::json;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+
+use super::auth::Token;
+use super::grpc::STOP_WAIT;
+use super::manager::{ApiError, Manager, WatchItem};
+use super::spec::RunSpec;
+use super::store::Status;
+
+/// Largest request body accepted.
+pub const MAX_BODY: usize = 1 << 20;
+/// Events per `/metrics` page by default, and at most.
+const DEFAULT_LIMIT: usize = 10_000;
+const MAX_LIMIT: usize = 100_000;
+
+static DASHBOARD: &str = include_str!("dashboard.html");
+
+#[derive(Clone)]
+pub struct AppState {
+    manager: Arc<Manager>,
+    token: Token,
+}
+
+/// An error answer: a status and a JSON body.
+pub struct HttpError {
+    status: StatusCode,
+    code: &'static str,
+    message: String,
+}
+
+impl HttpError {
+    fn new(status: StatusCode, code: &'static str, message: impl Into<String>) -> HttpError {
+        HttpError {
+            status,
+            code,
+            message: message.into(),
+        }
+    }
+
+    fn invalid(message: impl Into<String>) -> HttpError {
+        HttpError::new(StatusCode::BAD_REQUEST, "invalid_argument", message)
+    }
+}
+
+impl From<ApiError> for HttpError {
+    fn from(e: ApiError) -> Self {
+        let (status, code) = match &e {
+            ApiError::Invalid(_) => (StatusCode::BAD_REQUEST, "invalid_argument"),
+            ApiError::NotFound(_) => (StatusCode::NOT_FOUND, "not_found"),
+            ApiError::Conflict(_) => (StatusCode::CONFLICT, "failed_precondition"),
+            ApiError::Unauthenticated(_) => (StatusCode::UNAUTHORIZED, "unauthenticated"),
+            ApiError::Unavailable(_) => (StatusCode::SERVICE_UNAVAILABLE, "unavailable"),
+            ApiError::Internal(_) => (StatusCode::INTERNAL_SERVER_ERROR, "internal"),
+        };
+        HttpError::new(status, code, e.message())
+    }
+}
+
+impl IntoResponse for HttpError {
+    fn into_response(self) -> Response {
+        let body = Json(json!({"error": self.message, "code": self.code}));
+        let mut response = (self.status, body).into_response();
+        if self.status == StatusCode::UNAUTHORIZED {
+            response
+                .headers_mut()
+                .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+        }
+        response
+    }
+}
+
+fn body_rejection(r: BytesRejection) -> HttpError {
+    let status = r.status();
+    let code = if status == StatusCode::PAYLOAD_TOO_LARGE {
+        "payload_too_large"
+    } else {
+        "invalid_argument"
+    };
+    HttpError::new(status, code, r.body_text())
+}
+
+fn path_rejection(r: PathRejection) -> HttpError {
+    HttpError::invalid(r.body_text())
+}
+
+fn query_rejection(r: QueryRejection) -> HttpError {
+    HttpError::invalid(r.body_text())
+}
+
+/// Present on a request allowed to change something: same origin (or no `Origin`, as from
+/// programs) and the configured bearer token, if any.
+struct Mutating;
+
+impl FromRequestParts<AppState> for Mutating {
+    type Rejection = HttpError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, HttpError> {
+        if let Some(origin) = parts.headers.get(header::ORIGIN) {
+            let host = parts
+                .headers
+                .get(header::HOST)
+                .and_then(|h| h.to_str().ok());
+            let origin_host = origin
+                .to_str()
+                .ok()
+                .and_then(|o| o.split_once("://"))
+                .map(|(_, rest)| rest.trim_end_matches('/'));
+            if host.is_none() || origin_host != host {
+                return Err(HttpError::new(
+                    StatusCode::FORBIDDEN,
+                    "forbidden",
+                    "cross-origin requests may not change runs",
+                ));
+            }
+        }
+        let auth = parts
+            .headers
+            .get(header::AUTHORIZATION)
+            .map(|v| v.to_str().unwrap_or("\u{0}"));
+        state.token.check(auth).map_err(HttpError::from)?;
+        Ok(Mutating)
+    }
+}
+
+async fn blocking<T, F>(state: &AppState, f: F) -> Result<T, HttpError>
+where
+    T: Send + 'static,
+    F: FnOnce(&Manager) -> Result<T, ApiError> + Send + 'static,
+{
+    let m = state.manager.clone();
+    tokio::task::spawn_blocking(move || f(&m))
+        .await
+        .map_err(|e| HttpError::from(ApiError::internal(e)))?
+        .map_err(HttpError::from)
+}
+
+/// The router of every route above, on `manager`.
+pub fn router(manager: Arc<Manager>, token: Token) -> Router {
+    let state = AppState { manager, token };
+    Router::new()
+        .route("/", get(dashboard))
+        .route("/healthz", get(healthz))
+        .route("/metrics", get(prometheus))
+        .route("/api/runs", get(list_runs).post(start_run))
+        .route("/api/runs/{id}", get(get_run))
+        .route("/api/runs/{id}/stop", post(stop_run))
+        .route("/api/runs/{id}/metrics", get(metrics))
+        .route("/api/runs/{id}/events", get(events))
+        .fallback(|| async { HttpError::new(StatusCode::NOT_FOUND, "not_found", "no such route") })
+        .method_not_allowed_fallback(|| async {
+            HttpError::new(
+                StatusCode::METHOD_NOT_ALLOWED,
+                "method_not_allowed",
+                "this route does not take that method",
+            )
+        })
+        .layer(DefaultBodyLimit::max(MAX_BODY))
+        .layer(middleware::from_fn_with_state(
+            state.clone(),
+            count_requests,
+        ))
+        .with_state(state)
+}
+
+async fn count_requests(State(state): State<AppState>, request: Request, next: Next) -> Response {
+    let counters = &state.manager.counters;
+    counters.http_requests.fetch_add(1, Ordering::Relaxed);
+    let response = next.run(request).await;
+    if response.status().is_client_error() {
+        counters.rejected_requests.fetch_add(1, Ordering::Relaxed);
+    }
+    response
+}
+
+async fn dashboard() -> impl IntoResponse {
+    ([(header::CACHE_CONTROL, "no-cache")], Html(DASHBOARD))
+}
+
+async fn healthz(State(state): State<AppState>) -> Response {
+    if state.manager.is_shutting_down() {
+        (
+            StatusCode::SERVICE_UNAVAILABLE,
+            Json(json!({"status": "shutting_down"})),
+        )
+            .into_response()
+    } else {
+        Json(json!({"status": "ok"})).into_response()
+    }
+}
+
+async fn list_runs(State(state): State<AppState>) -> Result<Response, HttpError> {
+    let runs = blocking(&state, |m| m.list()).await?;
+    Ok(Json(json!({ "runs": runs })).into_response())
+}
+
+async fn start_run(
+    State(state): State<AppState>,
+    _: Mutating,
+    headers: HeaderMap,
+    body: Result<Bytes, BytesRejection>,
+) -> Result<Response, HttpError> {
+    let body = body.map_err(body_rejection)?;
+    let json_type = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| {
+            v.split(';')
+                .next()
+                .is_some_and(|t| t.trim().eq_ignore_ascii_case("application/json"))
+        });
+    if !json_type {
+        return Err(HttpError::new(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+            "a run spec must be sent as Content-Type: application/json",
+        ));
+    }
+    if body.iter().all(u8::is_ascii_whitespace) {
+        return Err(HttpError::invalid(
+            r#"the body must be a run spec, e.g. {"algo":"bc","dataset":"fl-noisy","offline_steps":1000}"#,
+        ));
+    }
+    let spec: RunSpec = serde_json::from_slice(&body)
+        .map_err(|e| HttpError::invalid(format!("the body is not a valid run spec: {e}")))?;
+    let run = blocking(&state, move |m| m.start(&spec)).await?;
+    let location = format!("/api/runs/{}", run.row.id);
+    Ok((
+        StatusCode::CREATED,
+        [(header::LOCATION, location)],
+        Json(run),
+    )
+        .into_response())
+}
+
+async fn get_run(
+    State(state): State<AppState>,
+    id: Result<Path<String>, PathRejection>,
+) -> Result<Response, HttpError> {
+    let Path(id) = id.map_err(path_rejection)?;
+    let run = blocking(&state, move |m| m.get(&id)).await?;
+    Ok(Json(run).into_response())
+}
+
+async fn stop_run(
+    State(state): State<AppState>,
+    _: Mutating,
+    id: Result<Path<String>, PathRejection>,
+) -> Result<Response, HttpError> {
+    let Path(id) = id.map_err(path_rejection)?;
+    let run_id = id.clone();
+    let run = blocking(&state, move |m| m.stop(&run_id)).await?;
+    let run = if run.row.status.is_terminal() {
+        run
+    } else {
+        state.manager.wait_settled(&id, STOP_WAIT).await?
+    };
+    Ok(Json(run).into_response())
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MetricsQuery {
+    key: Option<String>,
+    after: Option<u64>,
+    limit: Option<usize>,
+}
+
+fn keys(key: Option<&str>) -> Vec<String> {
+    key.map(|k| {
+        k.split(',')
+            .map(str::trim)
+            .filter(|k| !k.is_empty())
+            .map(str::to_string)
+            .collect()
+    })
+    .unwrap_or_default()
+}
+
+async fn metrics(
+    State(state): State<AppState>,
+    id: Result<Path<String>, PathRejection>,
+    query: Result<Query<MetricsQuery>, QueryRejection>,
+) -> Result<Response, HttpError> {
+    let Path(id) = id.map_err(path_rejection)?;
+    let Query(q) = query.map_err(query_rejection)?;
+    let limit = q.limit.unwrap_or(DEFAULT_LIMIT);
+    if !(1..=MAX_LIMIT).contains(&limit) {
+        return Err(HttpError::invalid(format!(
+            "limit must be in 1..={MAX_LIMIT}"
+        )));
+    }
+    let keys = keys(q.key.as_deref());
+    let after = q.after.unwrap_or(0);
+    let run = id.clone();
+    let events = blocking(&state, move |m| m.events(&run, after, &keys, limit)).await?;
+    Ok(Json(json!({"run": id, "events": events})).into_response())
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct EventsQuery {
+    after: Option<u64>,
+    key: Option<String>,
+}
+
+async fn events(
+    State(state): State<AppState>,
+    id: Result<Path<String>, PathRejection>,
+    query: Result<Query<EventsQuery>, QueryRejection>,
+    headers: HeaderMap,
+) -> Result<Response, HttpError> {
+    let Path(id) = id.map_err(path_rejection)?;
+    let Query(q) = query.map_err(query_rejection)?;
+    let after = match headers.get("last-event-id") {
+        Some(v) => v
+            .to_str()
+            .ok()
+            .and_then(|s| s.trim().parse::<u64>().ok())
+            .ok_or_else(|| HttpError::invalid("Last-Event-ID must be a sequence number"))?,
+        None => q.after.unwrap_or(0),
+    };
+    let mut rx = state
+        .manager
+        .watch(&id, after, keys(q.key.as_deref()), true)?;
+    let (tx, out) = mpsc::channel::<Result<Event, Infallible>>(64);
+    tokio::spawn(async move {
+        // The watch ends after the run's terminal state, or early when the server shuts down;
+        // only the first gets `end` (without it, browsers reconnect with Last-Event-ID).
+        let mut ended = false;
+        while let Some(item) = rx.recv().await {
+            let event = match item {
+                WatchItem::Event(e) => Event::default()
+                    .id(e.seq.to_string())
+                    .event("metric")
+                    .json_data(&e),
+                WatchItem::Run(v) => {
+                    ended = v.row.status.is_terminal();
+                    Event::default().event("run").json_data(&*v)
+                }
+            };
+            let Ok(event) = event else { continue };
+            if tx.send(Ok(event)).await.is_err() {
+                return;
+            }
+        }
+        if ended {
+            let _ = tx.send(Ok(Event::default().event("end").data("end"))).await;
+        }
+    });
+    Ok(Sse::new(ReceiverStream::new(out))
+        .keep_alive(KeepAlive::new().interval(Duration::from_secs(15)))
+        .into_response())
+}
+
+fn label(value: &str) -> String {
+    value
+        .replace('\\', "\\\\")
+        .replace('"', "\\\"")
+        .replace('\n', "\\n")
+}
+
+fn number(v: Option<f64>) -> String {
+    match v {
+        None => "NaN".into(),
+        Some(v) if v.is_nan() => "NaN".into(),
+        Some(v) if v == f64::INFINITY => "+Inf".into(),
+        Some(v) if v == f64::NEG_INFINITY => "-Inf".into(),
+        Some(v) if v == 0.0 || (1e-6..1e15).contains(&v.abs()) => format!("{v}"),
+        Some(v) => format!("{v:e}"),
+    }
+}
+
+/// The Prometheus text exposition of the server and its runs.
+async fn prometheus(State(state): State<AppState>) -> Result<Response, HttpError> {
+    let (runs, latest) = blocking(&state, |m| Ok((m.list()?, m.latest_values()?))).await?;
+    let m = &state.manager;
+    let c = &m.counters;
+    let mut out = String::new();
+    let mut metric = |name: &str, kind: &str, help: &str, lines: Vec<(String, String)>| {
+        let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} {kind}");
+        for (labels, value) in lines {
+            let _ = writeln!(out, "{name}{labels} {value}");
+        }
+    };
+    let plain = |v: u64| vec![(String::new(), v.to_string())];
+    metric(
+        "gyro_uptime_seconds",
+        "gauge",
+        "Seconds since this server started.",
+        vec![(String::new(), format!("{:.3}", m.uptime().as_secs_f64()))],
+    );
+    metric(
+        "gyro_max_runs",
+        "gauge",
+        "Runs this server trains at once (--max-runs).",
+        plain(m.max_runs() as u64),
+    );
+    metric(
+        "gyro_runs",
+        "gauge",
+        "Runs in the store by status.",
+        Status::ALL
+            .iter()
+            .map(|s| {
+                let n = runs.iter().filter(|r| r.row.status == *s).count();
+                (format!("{{status=\"{}\"}}", s.as_str()), n.to_string())
+            })
+            .collect(),
+    );
+    for (name, help, v) in [
+        (
+            "gyro_runs_created_total",
+            "Runs created since start.",
+            &c.runs_created,
+        ),
+        (
+            "gyro_runs_resumed_total",
+            "Interrupted runs resumed at start.",
+            &c.runs_resumed,
+        ),
+        (
+            "gyro_runs_finished_total",
+            "Runs finished since start.",
+            &c.runs_finished,
+        ),
+        (
+            "gyro_runs_failed_total",
+            "Runs failed since start.",
+            &c.runs_failed,
+        ),
+        (
+            "gyro_runs_stopped_total",
+            "Runs stopped since start.",
+            &c.runs_stopped,
+        ),
+        (
+            "gyro_metric_events_total",
+            "Metric events stored since start.",
+            &c.metric_events,
+        ),
+        (
+            "gyro_http_requests_total",
+            "HTTP requests served.",
+            &c.http_requests,
+        ),
+        (
+            "gyro_grpc_requests_total",
+            "gRPC learner calls served.",
+            &c.grpc_requests,
+        ),
+        (
+            "gyro_rejected_requests_total",
+            "HTTP 4xx answers and gRPC calls refused for bad input or authentication.",
+            &c.rejected_requests,
+        ),
+    ] {
+        metric(name, "counter", help, plain(v.load(Ordering::Relaxed)));
+    }
+    metric(
+        "gyro_watchers",
+        "gauge",
+        "Open metric streams (WatchRun and SSE).",
+        vec![(
+            String::new(),
+            c.watchers.load(Ordering::Relaxed).to_string(),
+        )],
+    );
+    metric(
+        "gyro_run_step",
+        "gauge",
+        "Updates done by a run.",
+        runs.iter()
+            .map(|r| {
+                (
+                    format!(
+                        "{{run=\"{}\",algo=\"{}\",status=\"{}\"}}",
+                        label(&r.row.id),
+                        label(&r.row.spec.algo),
+                        r.row.status.as_str()
+                    ),
+                    r.row.step.to_string(),
+                )
+            })
+            .collect(),
+    );
+    metric(
+        "gyro_run_total_steps",
+        "gauge",
+        "Updates a run plans in all.",
+        runs.iter()
+            .map(|r| {
+                (
+                    format!("{{run=\"{}\"}}", label(&r.row.id)),
+                    r.row.total_steps.to_string(),
+                )
+            })
+            .collect(),
+    );
+    metric(
+        "gyro_run_metric",
+        "gauge",
+        "Newest value of each metric key of each run (train/…, eval/…, trqam/…).",
+        latest
+            .iter()
+            .map(|(run, key, v)| {
+                (
+                    format!("{{run=\"{}\",key=\"{}\"}}", label(run), label(key)),
+                    number(*v),
+                )
+            })
+            .collect(),
+    );
+    Ok((
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
+        out,
+    )
+        .into_response())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn prometheus_values_and_labels_are_escaped() {
+        assert_eq!(label("a\"b\\c\nd"), "a\\\"b\\\\c\\nd");
+        assert_eq!(number(None), "NaN");
+        assert_eq!(number(Some(f64::INFINITY)), "+Inf");
+        assert_eq!(number(Some(0.5)), "0.5");
+        assert_eq!(number(Some(-2.5e-9)), "-2.5e-9");
+        assert_eq!(number(Some(1e300)).parse::<f64>().unwrap(), 1e300);
+        assert_eq!(keys(Some("a, b,,")), ["a", "b"]);
+    }
+}

@@ -1,0 +1,266 @@
+//! `learner`: the learner service — run manager, run store, gRPC (`gyro.learner.v1.Learner`)
+//! and HTTP (JSON API, Server-Sent Events, Prometheus, dashboard) in one process.
+//!
+//! - [`spec`]: a run's spec and its validation into a training plan;
+//! - [`store`]: SQLite (runs and metric events) under `--data DIR`;
+//! - [`manager`]: run threads, cancellation, the queue, watchers, resume after restart;
+//! - [`grpc`]: the gRPC service; [`http`]: the axum router; [`auth`]: the bearer token.
+//!
+//! [`serve`] runs both servers on bound listeners until a shutdown future completes;
+//! [`run`] is the `gyro-server learner` command around it, and `gyro-server up` reuses it.
+
+pub mod auth;
+pub mod grpc;
+pub mod http;
+pub mod manager;
+pub mod spec;
+pub mod store;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::Args;
+use gyro_proto::learner::v1::learner_server::LearnerServer;
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+use tonic::transport::server::TcpIncoming;
+
+use auth::Token;
+use grpc::LearnerService;
+use manager::{Manager, ManagerConfig};
+
+/// Largest gRPC message, in bytes (GetPolicy carries whole networks).
+pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
+/// How long open calls and run threads get to finish after a shutdown signal.
+const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
+
+/// Arguments of `gyro-server learner` (and the server part of `up`).
+#[derive(Args, Debug, Clone)]
+pub struct LearnerArgs {
+    /// gRPC address (gyro.learner.v1.Learner, health, reflection). Port 0: any free port; the
+    /// chosen address is printed on stdout.
+    #[arg(long, default_value = "127.0.0.1:50052")]
+    pub listen: SocketAddr,
+    /// HTTP address (JSON API, Server-Sent Events, /metrics, dashboard). Port 0: any free port.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    pub http: SocketAddr,
+    /// Data directory: runs.sqlite (runs and metrics), runs/ID/ (checkpoints, reports),
+    /// datasets/ (dataset files runs may name).
+    #[arg(long, default_value = "gyro-data")]
+    pub data: PathBuf,
+    /// Require `Authorization: Bearer TOKEN` on every change (HTTP POST, gRPC StartRun/StopRun).
+    #[arg(long, env = "GYRO_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// Runs trained at once; further runs wait as `queued`.
+    #[arg(long, default_value_t = 2)]
+    pub max_runs: usize,
+}
+
+/// The addresses a started server listens on.
+#[derive(Debug, Clone, Copy)]
+pub struct Addresses {
+    pub grpc: SocketAddr,
+    pub http: SocketAddr,
+}
+
+/// Opens the store (resuming interrupted runs) and binds both listeners; call [`announce`] when
+/// ready to serve.
+pub async fn bind(
+    args: &LearnerArgs,
+) -> anyhow::Result<(Arc<Manager>, TcpListener, TcpListener, Addresses)> {
+    let config = ManagerConfig {
+        data_dir: args.data.clone(),
+        max_runs: args.max_runs,
+    };
+    let manager = tokio::task::spawn_blocking(move || Manager::open(config))
+        .await
+        .context("opening the run store failed")??;
+    let grpc = TcpListener::bind(args.listen)
+        .await
+        .with_context(|| format!("cannot listen on {}", args.listen))?;
+    let http = TcpListener::bind(args.http)
+        .await
+        .with_context(|| format!("cannot listen on {}", args.http))?;
+    let addrs = Addresses {
+        grpc: grpc.local_addr()?,
+        http: http.local_addr()?,
+    };
+    if args.token.is_none() && !(addrs.grpc.ip().is_loopback() && addrs.http.ip().is_loopback()) {
+        eprintln!(
+            "warning: listening beyond loopback without --token: anyone who reaches this machine can start and stop runs"
+        );
+    }
+    println!("  data: {}", args.data.display());
+    for id in manager.resumed() {
+        println!("  resuming {id} from its latest checkpoint");
+    }
+    Ok((manager, grpc, http, addrs))
+}
+
+/// Prints where the server listens, on stdout, the dashboard line last:
+/// `learner grpc listening on http://ADDR`, `learner http listening on http://ADDR`,
+/// `dashboard: http://ADDR/`.
+pub fn announce(addrs: &Addresses) {
+    println!("learner grpc listening on http://{}", addrs.grpc);
+    println!("learner http listening on http://{}", addrs.http);
+    println!("dashboard: http://{}/", addrs.http);
+    tracing::info!(?addrs, "learner ready");
+}
+
+/// Serves the learner over gRPC on `grpc` and HTTP on `http` until `shutdown` completes; then
+/// runs are interrupted (they resume at the next start), watchers end, health turns
+/// NOT_SERVING, and it returns once open calls are done.
+pub async fn serve<F>(
+    manager: Arc<Manager>,
+    token: Token,
+    grpc: TcpListener,
+    http: TcpListener,
+    shutdown: F,
+) -> anyhow::Result<()>
+where
+    F: Future<Output = ()> + Send + 'static,
+{
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<LearnerServer<LearnerService>>().await;
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(gyro_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection_v1 = reflection().build_v1()?;
+    let reflection_v1alpha = reflection().build_v1alpha()?;
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let stopping = manager.clone();
+    tokio::spawn(async move {
+        shutdown.await;
+        tracing::info!("learner shutting down");
+        stopping.begin_shutdown();
+        health
+            .set_not_serving::<LearnerServer<LearnerService>>()
+            .await;
+        health
+            .set_service_status("", tonic_health::ServingStatus::NotServing)
+            .await;
+        stop_tx.send_replace(true);
+    });
+    let stopped = |mut rx: watch::Receiver<bool>| async move {
+        let _ = rx.wait_for(|s| *s).await;
+    };
+    let service = LearnerService::new(manager.clone(), token.clone());
+    let grpc_server = tonic::transport::Server::builder()
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(
+            LearnerServer::new(service)
+                .max_decoding_message_size(1 << 20)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+        )
+        .serve_with_incoming_shutdown(
+            TcpIncoming::from(grpc).with_nodelay(Some(true)),
+            stopped(stop_rx.clone()),
+        );
+    let app = http::router(manager.clone(), token);
+    let http_server = axum::serve(http, app).with_graceful_shutdown(stopped(stop_rx));
+    let (g, h) = tokio::join!(grpc_server, http_server);
+    g.context("the gRPC server failed")?;
+    h.context("the HTTP server failed")?;
+    Ok(())
+}
+
+/// Completes on Ctrl-C or (on Unix) SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        if let Err(e) = tokio::signal::ctrl_c().await {
+            tracing::warn!("cannot listen for Ctrl-C: {e}");
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        use tokio::signal::unix::{signal, SignalKind};
+        match signal(SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(e) => {
+                tracing::warn!("cannot listen for SIGTERM: {e}");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = terminate => {}
+    }
+}
+
+/// Serves until `shutdown` (or a signal) and then gives open calls and run threads
+/// [`SHUTDOWN_GRACE`] to finish.
+pub async fn serve_until<F>(
+    manager: Arc<Manager>,
+    token: Token,
+    grpc: TcpListener,
+    http: TcpListener,
+    shutdown: F,
+) -> anyhow::Result<()>
+where
+    F: Future<Output = ()> + Send + 'static,
+{
+    let (tx, rx) = watch::channel(false);
+    tokio::spawn(async move {
+        tokio::select! {
+            _ = shutdown => {}
+            _ = shutdown_signal() => {}
+        }
+        tx.send_replace(true);
+    });
+    let mut signalled = rx.clone();
+    let mut deadline = rx;
+    let served = tokio::select! {
+        r = serve(manager.clone(), token, grpc, http, async move {
+            let _ = signalled.wait_for(|s| *s).await;
+        }) => r,
+        _ = async move {
+            let _ = deadline.wait_for(|s| *s).await;
+            tokio::time::sleep(SHUTDOWN_GRACE).await;
+        } => {
+            tracing::warn!("open calls did not finish within {SHUTDOWN_GRACE:?}; exiting");
+            Ok(())
+        }
+    };
+    manager.begin_shutdown();
+    let joined = tokio::task::spawn_blocking(move || manager.join_runs(SHUTDOWN_GRACE))
+        .await
+        .unwrap_or(false);
+    if !joined {
+        tracing::warn!(
+            "some runs did not stop within {SHUTDOWN_GRACE:?}; they resume at the next start"
+        );
+    }
+    served
+}
+
+pub fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")
+}
+
+/// `gyro-server learner`.
+pub fn run(args: LearnerArgs) -> anyhow::Result<()> {
+    let token = Token::new(args.token.clone())?;
+    runtime()?.block_on(async move {
+        println!("gyro-server learner");
+        let (manager, grpc, http, addrs) = bind(&args).await?;
+        announce(&addrs);
+        serve_until(manager, token, grpc, http, std::future::pending()).await
+    })
+}
