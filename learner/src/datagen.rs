@@ -125,8 +125,9 @@ impl DatasetSpec {
     }
 }
 
-/// Generates the dataset; `progress(episodes_done)` is called after every round of episodes.
-pub fn generate(spec: &DatasetSpec, mut progress: impl FnMut(usize)) -> Result<Dataset> {
+/// Generates the dataset; `progress(episodes_done)` is called after every round of episodes, and
+/// returning `false` from it stops with [`crate::LearnerError::Cancelled`].
+pub fn generate(spec: &DatasetSpec, mut progress: impl FnMut(usize) -> bool) -> Result<Dataset> {
     spec.validate()?;
     let n = spec.parallel.min(spec.episodes);
     let mut env = LocalEnv::new(spec.env.clone(), n, spec.seed, 1)?;
@@ -193,7 +194,9 @@ pub fn generate(spec: &DatasetSpec, mut progress: impl FnMut(usize)) -> Result<D
         // are ignored by the autoreset contract).
         obs = env.step(&vec![0.0; n * ACT_DIM])?.observations.clone();
         done += active;
-        progress(done);
+        if !progress(done) {
+            return Err(crate::LearnerError::Cancelled);
+        }
     }
     let mut meta = DatasetMeta::new(
         spec.env.clone(),
@@ -221,7 +224,11 @@ mod tests {
     fn presets_generate_whole_episodes_with_truncation_flags() {
         for name in PRESETS {
             let mut calls = vec![];
-            let d = generate(&small(name), |n| calls.push(n)).unwrap();
+            let d = generate(&small(name), |n| {
+                calls.push(n);
+                true
+            })
+            .unwrap();
             assert_eq!(d.len(), 7 * 110, "{name}");
             assert_eq!(calls, vec![4, 7]);
             let c = d.columns();
@@ -240,7 +247,7 @@ mod tests {
     #[test]
     fn fl_expert_data_is_competent_and_random_data_is_not() {
         let mean_reward = |name: &str| {
-            let d = generate(&small(name), |_| {}).unwrap();
+            let d = generate(&small(name), |_| true).unwrap();
             d.columns().rewards.iter().map(|&r| r as f64).sum::<f64>() / d.len() as f64
         };
         let (expert, noisy, random) = (
@@ -254,8 +261,8 @@ mod tests {
         );
         // FL actions are deterministic: regenerating gives the same data.
         assert_eq!(
-            generate(&small("fl-noisy"), |_| {}).unwrap(),
-            generate(&small("fl-noisy"), |_| {}).unwrap()
+            generate(&small("fl-noisy"), |_| true).unwrap(),
+            generate(&small("fl-noisy"), |_| true).unwrap()
         );
     }
 
@@ -264,9 +271,9 @@ mod tests {
         assert!(preset("expert").is_err());
         let mut s = small("fl-noisy");
         s.source = DataSource::Fl { noise: f64::NAN };
-        assert!(generate(&s, |_| {}).is_err());
+        assert!(generate(&s, |_| true).is_err());
         let mut s = small("random");
         s.episodes = 0;
-        assert!(generate(&s, |_| {}).is_err());
+        assert!(generate(&s, |_| true).is_err());
     }
 }

@@ -25,6 +25,9 @@ pub enum LearnerError {
     /// shape or dtype, NaN, missing metadata…).
     #[error("{}: {message}", path.display())]
     BadFile { path: PathBuf, message: String },
+    /// The caller asked the work to stop (a run's stop request, server shutdown).
+    #[error("cancelled")]
+    Cancelled,
     /// An argument is invalid (shapes that do not agree, NaN in a transition, bad configuration).
     #[error("{0}")]
     Invalid(String),

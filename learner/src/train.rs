@@ -176,8 +176,10 @@ pub struct Trainer<'a> {
     pub sink: &'a mut dyn MetricSink,
     /// Where checkpoints go (`DIR/step-N/`); `None` keeps none.
     pub checkpoint_dir: Option<PathBuf>,
-    /// Called after every update with (updates done, total updates planned).
-    pub progress: &'a mut dyn FnMut(u64, u64),
+    /// Called after every update and every batched environment step with (updates done, total
+    /// updates planned); returning `false` stops the run with [`LearnerError::Cancelled`] (the
+    /// latest checkpoint stays complete: checkpoints are written atomically).
+    pub progress: &'a mut dyn FnMut(u64, u64) -> bool,
 }
 
 /// Events of an evaluation report under `eval/…` keys.
@@ -270,7 +272,9 @@ impl Trainer<'_> {
                             replay: &ReplayBuffer,
                             window: &mut Window|
          -> Result<()> {
-            (this.progress)(state.updates, total_updates);
+            if !(this.progress)(state.updates, total_updates) {
+                return Err(LearnerError::Cancelled);
+            }
             let t = now(&started);
             if state.updates.is_multiple_of(cfg.log_every) {
                 let mut events = window.drain(state.updates, t);
@@ -360,6 +364,9 @@ impl Trainer<'_> {
                     }
                 } else {
                     self.algo.act(&obs, &mut actions, &mut state.rng, true)?;
+                }
+                if !(self.progress)(state.updates, total_updates) {
+                    return Err(LearnerError::Cancelled);
                 }
                 let out = env.step(&actions)?;
                 replay.push_env_step(&obs, &actions, out)?;
@@ -556,7 +563,7 @@ mod tests {
                 parallel: 4,
                 ..datagen::preset("fl-noisy").unwrap()
             },
-            |_| {},
+            |_| true,
         )
         .unwrap();
         let dir = std::env::temp_dir().join(format!("gyro-train-{}", std::process::id()));
@@ -565,7 +572,7 @@ mod tests {
         std::fs::create_dir_all(&b_dir).unwrap();
         let mut algo = small_bc(1);
         let mut sink = Memory(vec![]);
-        let mut progress = |_: u64, _: u64| {};
+        let mut progress = |_: u64, _: u64| true;
         let full = Trainer {
             config: config(),
             algo: &mut algo,
@@ -622,7 +629,7 @@ mod tests {
         let mut algo = small_bc(2);
         let mut sink = Memory(vec![]);
         let mut env = LocalEnv::new(EnvConfig::default(), 4, 5, 1).unwrap();
-        let mut progress = |_: u64, _: u64| {};
+        let mut progress = |_: u64, _: u64| true;
         let cfg = TrainConfig {
             offline_steps: 0,
             online_steps: 120,

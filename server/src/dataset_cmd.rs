@@ -71,7 +71,10 @@ pub fn run(args: DatasetArgs) -> anyhow::Result<()> {
             .progress_chars("=> "),
     );
     bar.set_message(spec.name.clone());
-    let dataset = datagen::generate(&spec, |done| bar.set_position(done as u64))?;
+    let dataset = datagen::generate(&spec, |done| {
+        bar.set_position(done as u64);
+        true
+    })?;
     bar.finish_and_clear();
     dataset
         .save(&args.output)

@@ -169,7 +169,7 @@ fn load_dataset(spec: &str, seed: u64) -> anyhow::Result<Dataset> {
     if datagen::PRESETS.contains(&spec) {
         let mut preset = datagen::preset(spec)?;
         preset.seed = seed;
-        return Ok(datagen::generate(&preset, |_| {})?);
+        return Ok(datagen::generate(&preset, |_| true)?);
     }
     let path = Path::new(spec);
     if !path.exists() {
@@ -256,7 +256,10 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         None
     };
     let progress_bar = bar.clone();
-    let mut progress = move |done: u64, _total: u64| progress_bar.set_position(done);
+    let mut progress = move |done: u64, _total: u64| {
+        progress_bar.set_position(done);
+        true
+    };
     let report = {
         let mut trainer = Trainer {
             config: train.clone(),

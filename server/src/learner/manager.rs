@@ -10,12 +10,11 @@
 //! A run thread drives the learner's synchronous [`Trainer`] with the in-process simulator
 //! ([`LocalEnv`]). Its [`MetricSink`] writes events to the store and publishes them.
 //!
-//! Stopping: StopRun (or server shutdown) sets a flag. The trainer has no cancellation hook yet,
-//! so the run thread leaves it in two ways: the progress callback (called after every update,
-//! and by the dataset generator after every round of episodes) unwinds with an [`Interrupt`]
-//! payload via `resume_unwind` (no panic message; caught by the thread's `catch_unwind`), and the
-//! sink refuses further events. Neither can happen inside a checkpoint write (those are atomic
-//! renames anyway), so the latest checkpoint is always complete. An evaluation in progress runs
+//! Stopping: StopRun (or server shutdown) sets a flag. The trainer's progress callback (called
+//! after every update and environment step, and by the dataset generator after every round of
+//! episodes) returns `false` once it is set, which ends the trainer with `Cancelled`; the sink
+//! also refuses further events. Checkpoint writes are atomic renames, so the latest checkpoint is
+//! always complete. An evaluation in progress runs
 //! to its end first. A run interrupted by shutdown keeps the status `running` in the store, so
 //! the next start resumes it from its latest checkpoint, exactly as after a crash.
 
@@ -46,9 +45,6 @@ const BUS_CAPACITY: usize = 4096;
 const BACKLOG_PAGE: usize = 2000;
 /// Items buffered for one watcher that does not read them yet.
 const WATCH_BUFFER: usize = 256;
-
-/// The unwinding payload that takes a run thread out of the trainer when it must stop.
-struct Interrupt;
 
 /// What went wrong, in the terms both APIs answer with.
 #[derive(Debug, Clone, PartialEq)]
@@ -621,10 +617,6 @@ impl Manager {
     fn run_thread(self: Arc<Self>, id: String, cancel: Arc<AtomicBool>) {
         let result =
             std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.execute(&id, &cancel)));
-        let result = match result {
-            Err(payload) if payload.is::<Interrupt>() => Ok(Err(anyhow::anyhow!("interrupted"))),
-            other => other,
-        };
         let outcome = match result {
             Ok(Ok(rate)) => Some((Status::Finished, None, Some(rate))),
             Ok(Err(_)) if cancel.load(Ordering::SeqCst) => Some((Status::Stopped, None, None)),
@@ -694,12 +686,8 @@ impl Manager {
             tracing::info!(run = id, step = resume_step, dropped, checkpoint = %r.display(), "resuming");
         }
         self.rewrite_jsonl(id, &dir.join("metrics.jsonl"))?;
-        // Leaves the trainer (or the dataset generator) at once when the run must stop.
-        let check = || {
-            if cancel.load(Ordering::SeqCst) || self.is_shutting_down() {
-                std::panic::resume_unwind(Box::new(Interrupt));
-            }
-        };
+        // Tells the trainer (or the dataset generator) to stop when the run must.
+        let check = || !(cancel.load(Ordering::SeqCst) || self.is_shutting_down());
         let mut train = plan.train.clone();
         let dataset = match &plan.data {
             DataChoice::None => None,
