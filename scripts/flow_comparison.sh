@@ -5,15 +5,15 @@
 # curves and the KL-tracking plot.
 #
 # Usage: scripts/flow_comparison.sh [OUT_DIR]            (default runs/flow-comparison)
-# Budgets (environment variables): SEEDS="0 1 2" PRETRAIN=2000 OFFLINE=4000 ONLINE=2000
+# Budgets (environment variables): SEEDS="0 1 2" PRETRAIN=2000 OFFLINE=1500 ONLINE=1000
 #   HIDDEN=128x2 ENVS=8 EPISODES=1000. Wall time is printed at the end.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-runs/flow-comparison}
 SEEDS=${SEEDS:-"0 1 2"}
 PRETRAIN=${PRETRAIN:-2000}
-OFFLINE=${OFFLINE:-4000}
-ONLINE=${ONLINE:-2000}
+OFFLINE=${OFFLINE:-1500}
+ONLINE=${ONLINE:-1000}
 HIDDEN=${HIDDEN:-128x2}
 ENVS=${ENVS:-8}
 EPISODES=${EPISODES:-1000}
@@ -25,7 +25,7 @@ mkdir -p "$out"
 data="$out/fl-noisy.safetensors"
 [ -f "$data" ] || "$bin" dataset --preset fl-noisy --episodes "$EPISODES" --seed 1000 -o "$data"
 common=(--dataset "$data" --pretrain-steps "$PRETRAIN" --offline-steps "$OFFLINE" --online-steps "$ONLINE"
-        --set hidden="$HIDDEN" num_envs="$ENVS" eval_every=1000 eval_trials=50 final_eval_trials=200
+        --set hidden="$HIDDEN" num_envs="$ENVS" eval_every=500 eval_trials=50 final_eval_trials=200
         checkpoint_every=0 log_every=100)
 runs=()
 for seed in $SEEDS; do
