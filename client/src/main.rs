@@ -5,6 +5,8 @@
 //! call (the gRPC code and message are printed) or the watched run failed or was stopped, 2 for
 //! usage errors and when the server cannot be reached.
 
+mod sim_bench;
+
 use std::collections::HashMap;
 use std::io::Write;
 use std::process::ExitCode;
@@ -41,6 +43,14 @@ struct Cli {
     /// Print JSON instead of text.
     #[arg(long, global = true)]
     json: bool,
+    /// A simulator's gRPC address (for `sim` commands).
+    #[arg(
+        long,
+        env = "GYRO_SIM",
+        default_value = "http://127.0.0.1:50051",
+        global = true
+    )]
+    sim: String,
     #[command(subcommand)]
     command: Command,
 }
@@ -50,6 +60,15 @@ enum Command {
     /// Training runs on the learner.
     #[command(subcommand)]
     Runs(RunsCommand),
+    /// Simulator servers (`gyro-server sim`).
+    #[command(subcommand)]
+    Sim(SimCommand),
+}
+
+#[derive(Subcommand, Debug)]
+enum SimCommand {
+    /// Remote stepping throughput over a pipelined session (env steps per second).
+    Bench(sim_bench::SimBenchArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -429,7 +448,12 @@ async fn watch(
 
 async fn execute(cli: &Cli) -> Result<(), Failure> {
     let json = cli.json;
-    let Command::Runs(cmd) = &cli.command;
+    let cmd = match &cli.command {
+        Command::Runs(cmd) => cmd,
+        Command::Sim(SimCommand::Bench(args)) => {
+            return Ok(sim_bench::run(&cli.sim, args, json).await?)
+        }
+    };
     if let RunsCommand::Watch(w) = cmd {
         return watch(cli, &w.id, w.after, w.reconnect_for, json).await;
     }
