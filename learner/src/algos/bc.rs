@@ -166,7 +166,7 @@ impl Algorithm for Bc {
         observations: &[f32],
         actions: &mut [f32],
         rng: &mut RunRng,
-        _explore: bool,
+        explore: bool,
     ) -> Result<()> {
         let (od, ad) = (self.config.flow.obs_dim, self.config.flow.act_dim);
         let n = observations.len() / od;
@@ -177,7 +177,11 @@ impl Algorithm for Bc {
             actions.len()
         );
         let s = Tensor::from_slice(observations, (n, od), &Device::Cpu).ctx("observations")?;
-        let x0 = normal(rng, (n, ad), DType::F32, &Device::Cpu)?;
+        let x0 = if explore {
+            normal(rng, (n, ad), DType::F32, &Device::Cpu)?
+        } else {
+            Tensor::zeros((n, ad), DType::F32, &Device::Cpu).ctx("x₀ = 0")?
+        };
         let a: Vec<f32> = self
             .policy
             .act(&s, &x0)?

@@ -665,9 +665,16 @@ impl AmCore {
         Ok(())
     }
 
-    /// Actions of v_θ's ODE sampler for N observations (row-major N × obs → N × d); x₀ ~ N(0, I)
-    /// from `rng`.
-    pub fn act(&self, observations: &[f32], actions: &mut [f32], rng: &mut RunRng) -> Result<()> {
+    /// Actions of v_θ's ODE sampler for N observations (row-major N × obs → N × d): x₀ ~ N(0, I)
+    /// from `rng` when exploring, x₀ = 0 (the noise's mode, so a deterministic function of s, as
+    /// the evaluation protocol requires) otherwise.
+    pub fn act(
+        &self,
+        observations: &[f32],
+        actions: &mut [f32],
+        rng: &mut RunRng,
+        explore: bool,
+    ) -> Result<()> {
         let (o, d) = (self.config.obs_dim, self.config.act_dim);
         ensure!(
             observations.len().is_multiple_of(o) && actions.len() * o == observations.len() * d,
@@ -682,7 +689,11 @@ impl AmCore {
         let s = Tensor::from_slice(observations, (n, o), &self.device())
             .and_then(|s| s.to_dtype(self.dtype()))
             .ctx("observations")?;
-        let x0 = normal(rng, (n, d), self.dtype(), &self.device())?;
+        let x0 = if explore {
+            normal(rng, (n, d), self.dtype(), &self.device())?
+        } else {
+            Tensor::zeros((n, d), self.dtype(), &self.device()).ctx("x₀ = 0")?
+        };
         let a: Vec<f32> = self
             .policy
             .act(&s, &x0)?

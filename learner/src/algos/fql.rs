@@ -10,7 +10,8 @@
 //! 4. one backward of L_Q + L_BC + L_μ, one Adam step per network (each network's loss reaches
 //!    only its own parameters), Polyak update of Q̄.
 //!
-//! Acting: a = clip(μ(s, z)) with z ~ N(0, I) from the caller's RNG (deterministic given z).
+//! Acting: a = clip(μ(s, z)) with z ~ N(0, I) from the caller's RNG while exploring, z = 0 for
+//! evaluation (a deterministic function of s).
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -271,7 +272,7 @@ impl Algorithm for Fql {
         observations: &[f32],
         actions: &mut [f32],
         rng: &mut RunRng,
-        _explore: bool,
+        explore: bool,
     ) -> Result<()> {
         let n = observations.len() / OBS;
         ensure!(
@@ -281,7 +282,11 @@ impl Algorithm for Fql {
             actions.len()
         );
         let s = Tensor::from_slice(observations, (n, OBS), &Device::Cpu).ctx("observations")?;
-        let z = normal(rng, (n, ACT), DType::F32, &Device::Cpu)?;
+        let z = if explore {
+            normal(rng, (n, ACT), DType::F32, &Device::Cpu)?
+        } else {
+            Tensor::zeros((n, ACT), DType::F32, &Device::Cpu).ctx("z = 0")?
+        };
         let a: Vec<f32> = self
             .act_tensor(&s, &z)?
             .flatten_all()

@@ -277,9 +277,9 @@ impl Algorithm for Trqam {
         observations: &[f32],
         actions: &mut [f32],
         rng: &mut RunRng,
-        _explore: bool,
+        explore: bool,
     ) -> Result<()> {
-        self.core.act(observations, actions, rng)
+        self.core.act(observations, actions, rng, explore)
     }
 
     /// L_BC on v_ψ alone ([`Trqam::bc_step`]).
