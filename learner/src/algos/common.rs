@@ -399,6 +399,50 @@ pub fn critic_action_grad(q: &MlpWeights, s: &Tensor, x: &Tensor) -> Result<(Ten
     Ok((grad, value))
 }
 
+/// A minibatch as the TD loss reads it; `a2` is the next action the policy chose at `s2`.
+pub struct TdInputs<'a> {
+    pub s: &'a Tensor,
+    pub a: &'a Tensor,
+    pub r: &'a Tensor,
+    pub done: &'a Tensor,
+    pub s2: &'a Tensor,
+    pub a2: &'a Tensor,
+}
+
+/// The ensemble TD loss of spec §0: Σ_e mean_b (Q_e(s,a) − y)² with
+/// y = r + γ(1 − terminal)·agg_e Q̄_e(s′, a′) (target through detached weights); returns the loss
+/// (gradient into `critic` only) and mean Q(s, a).
+pub fn td_loss(
+    critic: &Mlp,
+    target: &Mlp,
+    t: TdInputs<'_>,
+    how: Aggregate,
+    rho: f64,
+    discount: f64,
+) -> Result<(Tensor, f64)> {
+    let q2 = target
+        .detached()
+        .forward_cat(&[t.s2, t.a2])?
+        .squeeze(2)
+        .ctx("target values")?;
+    let next = aggregate(&q2, how, rho)?;
+    let y = t
+        .done
+        .affine(-discount, discount)
+        .and_then(|m| m.mul(&next))
+        .and_then(|v| v + t.r)
+        .ctx("TD target")?;
+    let q = critic.forward_cat(&[t.s, t.a])?.squeeze(2).ctx("Q(s, a)")?;
+    let loss = q
+        .broadcast_sub(&y)
+        .and_then(|e| e.sqr())
+        .and_then(|e| e.mean(1))
+        .and_then(|e| e.sum_all())
+        .ctx("L_Q")?;
+    let q_mean = scalar(&q.mean_all().ctx("mean Q")?)?;
+    Ok((loss, q_mean))
+}
+
 /// The adjoint-matching loss and the KL estimate of one rollout.
 pub struct AmTerms {
     /// L_AM + kl_penalty·D̂ as a tracked scalar (parameter gradients into v_θ only).
@@ -745,31 +789,21 @@ impl AmCore {
         let b = batch.len();
         let x0 = normal(rng, (b, c.act_dim), self.dtype(), &self.device())?;
         let a2 = sample_actions(&self.policy.net().detached(), &s2, &x0, c.flow_steps)?;
-        let q2 = self
-            .critic_target
-            .detached()
-            .forward_cat(&[&s2, &a2])?
-            .squeeze(2)
-            .ctx("target values")?;
-        let next = aggregate(&q2, c.aggregate, c.rho)?;
-        let y = done
-            .affine(-c.discount, c.discount)
-            .and_then(|m| m.mul(&next))
-            .and_then(|v| v + r)
-            .ctx("TD target")?;
-        let q = self
-            .critic
-            .forward_cat(&[&s, &a])?
-            .squeeze(2)
-            .ctx("Q(s, a)")?;
-        let loss = q
-            .broadcast_sub(&y)
-            .and_then(|e| e.sqr())
-            .and_then(|e| e.mean(1))
-            .and_then(|e| e.sum_all())
-            .ctx("L_Q")?;
-        let q_mean = scalar(&q.mean_all().ctx("mean Q")?)?;
-        Ok((loss, q_mean))
+        td_loss(
+            &self.critic,
+            &self.critic_target,
+            TdInputs {
+                s: &s,
+                a: &a,
+                r: &r,
+                done: &done,
+                s2: &s2,
+                a2: &a2,
+            },
+            c.aggregate,
+            c.rho,
+            c.discount,
+        )
     }
 
     /// One L_BC step on v_ψ alone (BC pretraining, spec §4); call [`AmCore::sync_policy_from_bc`]

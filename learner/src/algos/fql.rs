@@ -20,10 +20,10 @@ use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::algo::{Algorithm, Metric};
-use crate::algos::common::{scalar, set_config_field};
+use crate::algos::common::{scalar, set_config_field, td_loss, TdInputs};
 use crate::error::{ensure, invalid, Context, Result};
 use crate::flow::{bc_loss_sampled, clip_action, sample_actions, FlowConfig, FlowPolicy};
-use crate::nn::{aggregate, Activation, Aggregate, Mlp, MlpConfig};
+use crate::nn::{Activation, Aggregate, Mlp, MlpConfig};
 use crate::optim::{clip_grad_norm, polyak_update, Adam, AdamConfig};
 use crate::params::ParamStore;
 use crate::replay::Batch;
@@ -202,29 +202,21 @@ impl Algorithm for Fql {
         // 1. critic
         let z2 = normal(rng, (b, ACT), DType::F32, &Device::Cpu)?;
         let a2 = self.act_tensor(s2, &z2)?;
-        let q2 = self
-            .target
-            .detached()
-            .forward_cat(&[s2, &a2])?
-            .squeeze(2)
-            .ctx("Q̄(s′, a′)")?;
-        let next = aggregate(&q2, c.aggregate, c.rho)?;
-        let y = done
-            .affine(-c.discount, c.discount)
-            .and_then(|m| m.mul(&next))
-            .and_then(|v| v + r)
-            .ctx("TD target")?;
-        let q = self
-            .critic
-            .forward_cat(&[s, a])?
-            .squeeze(2)
-            .ctx("Q(s, a)")?;
-        let critic_loss = q
-            .broadcast_sub(&y)
-            .and_then(|e| e.sqr())
-            .and_then(|e| e.mean(1))
-            .and_then(|e| e.sum_all())
-            .ctx("L_Q")?;
+        let (critic_loss, q_mean) = td_loss(
+            &self.critic,
+            &self.target,
+            TdInputs {
+                s,
+                a,
+                r,
+                done,
+                s2,
+                a2: &a2,
+            },
+            c.aggregate,
+            c.rho,
+            c.discount,
+        )?;
         // 2. BC
         let bc_loss = bc_loss_sampled(&self.bc.net().weights(), s, a, rng)?;
         // 3. actor: distillation towards the flow's ODE action plus the critic's pull
@@ -263,7 +255,7 @@ impl Algorithm for Fql {
             ("train/bc_loss".into(), scalar(&bc_loss)?),
             ("train/actor_loss".into(), scalar(&actor_loss)?),
             ("fql/distill_loss".into(), scalar(&distill)?),
-            ("train/q_mean".into(), scalar(&q.mean_all().ctx("mean Q")?)?),
+            ("train/q_mean".into(), q_mean),
         ])
     }
 
