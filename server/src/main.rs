@@ -6,6 +6,7 @@ mod dataset_cmd;
 mod envargs;
 mod learner;
 mod plot;
+mod remote_env;
 mod sim_commands;
 mod sim_service;
 mod train_cmd;

@@ -57,6 +57,13 @@ pub struct TrainArgs {
     /// and the algorithm's keys (bc: lr, grad_clip, hidden, flow_steps).
     #[arg(long = "set", value_name = "KEY=VALUE", num_args = 1..)]
     pub settings: Vec<String>,
+    /// Run the online phase on remote simulator servers (`gyro-server sim`) instead of in
+    /// process: repeat for several servers; instances are sharded across them, with failover.
+    #[arg(long = "sim", value_name = "URL")]
+    pub sim: Vec<String>,
+    /// With --sim: seconds a step waits for a healthy server before the run fails.
+    #[arg(long, default_value_t = 30.0)]
+    pub sim_max_wait: f64,
 }
 
 /// What `run.json` records.
@@ -245,15 +252,28 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             .progress_chars("=> "),
     );
     bar.set_prefix(args.algo.clone());
-    let mut env = if train.online_steps > 0 {
-        Some(LocalEnv::new(
+    let mut env: Option<Box<dyn gyro_learner::env::EnvSource>> = if train.online_steps == 0 {
+        None
+    } else if args.sim.is_empty() {
+        Some(Box::new(LocalEnv::new(
             train.env.clone(),
             train.num_envs,
             train.seed,
             1,
-        )?)
+        )?))
     } else {
-        None
+        let options = crate::remote_env::RemoteEnvOptions {
+            max_wait: std::time::Duration::try_from_secs_f64(args.sim_max_wait)
+                .context("--sim-max-wait must be a non-negative number of seconds")?,
+            ..Default::default()
+        };
+        Some(Box::new(crate::remote_env::RemoteEnv::connect_with(
+            &args.sim,
+            train.env.clone(),
+            train.num_envs,
+            train.seed,
+            options,
+        )?))
     };
     let progress_bar = bar.clone();
     let mut progress = move |done: u64, _total: u64| {
@@ -270,7 +290,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         };
         let env_ref: Option<&mut dyn gyro_learner::env::EnvSource> = env
             .as_mut()
-            .map(|e| e as &mut dyn gyro_learner::env::EnvSource);
+            .map(|e| e.as_mut() as &mut dyn gyro_learner::env::EnvSource);
         trainer.run(dataset.as_ref(), env_ref, resume.as_deref())?
     };
     bar.finish_and_clear();

@@ -8,7 +8,8 @@
 //! event is lost between the two; a watcher that falls behind the channel reads the store again.
 //!
 //! A run thread drives the learner's synchronous [`Trainer`] with the in-process simulator
-//! ([`LocalEnv`]). Its [`MetricSink`] writes events to the store and publishes them.
+//! ([`LocalEnv`]), or with remote simulator servers ([`RemoteEnv`]) when the server was started
+//! with `--sim URL…`. Its [`MetricSink`] writes events to the store and publishes them.
 //!
 //! Stopping: StopRun (or server shutdown) sets a flag. The trainer's progress callback (called
 //! after every update and environment step, and by the dataset generator after every round of
@@ -37,6 +38,7 @@ use tokio::sync::{broadcast, mpsc, watch};
 
 use super::spec::{self, DataChoice, RunSpec};
 use super::store::{RunRow, Status, Store, StoredEvent};
+use crate::remote_env::RemoteEnv;
 use crate::train_cmd::{build_algorithm, RunFile};
 
 /// Capacity of the broadcast channel of metric events and status changes.
@@ -130,6 +132,9 @@ pub struct ManagerConfig {
     pub data_dir: PathBuf,
     /// Runs training at once; more wait in the queue.
     pub max_runs: usize,
+    /// `--sim URL…`: online phases step on these simulator servers ([`RemoteEnv`]); empty: in
+    /// process ([`LocalEnv`]).
+    pub sim: Vec<String>,
 }
 
 struct Active {
@@ -711,10 +716,22 @@ impl Manager {
             dir.join("run.json"),
             serde_json::to_string_pretty(&run_file)?,
         )?;
-        let mut env = if train.online_steps > 0 {
-            Some(LocalEnv::new(train.env.clone(), train.num_envs, seed, 1)?)
-        } else {
+        let mut env: Option<Box<dyn EnvSource>> = if train.online_steps == 0 {
             None
+        } else if self.config.sim.is_empty() {
+            Some(Box::new(LocalEnv::new(
+                train.env.clone(),
+                train.num_envs,
+                seed,
+                1,
+            )?))
+        } else {
+            Some(Box::new(RemoteEnv::connect(
+                &self.config.sim,
+                train.env.clone(),
+                train.num_envs,
+                seed,
+            )?))
         };
         let mut sink = RunSink {
             manager: self,
@@ -737,7 +754,7 @@ impl Manager {
         }
         .run(
             dataset.as_ref(),
-            env.as_mut().map(|e| e as &mut dyn EnvSource),
+            env.as_mut().map(|e| e.as_mut() as &mut dyn EnvSource),
             resume.as_deref(),
         )?;
         drop(sink);

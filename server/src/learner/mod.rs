@@ -58,6 +58,10 @@ pub struct LearnerArgs {
     /// Runs trained at once; further runs wait as `queued`.
     #[arg(long, default_value_t = 2)]
     pub max_runs: usize,
+    /// Run every run's online phase on these simulator servers (`gyro-server sim`; repeat for
+    /// several, instances are sharded across them with failover) instead of in process.
+    #[arg(long = "sim", value_name = "URL")]
+    pub sim: Vec<String>,
 }
 
 /// The addresses a started server listens on.
@@ -75,6 +79,7 @@ pub async fn bind(
     let config = ManagerConfig {
         data_dir: args.data.clone(),
         max_runs: args.max_runs,
+        sim: args.sim.clone(),
     };
     let manager = tokio::task::spawn_blocking(move || Manager::open(config))
         .await
