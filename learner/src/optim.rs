@@ -146,7 +146,11 @@ impl Adam {
                         g.dims(),
                         s.param.dims()
                     );
+                    // A variable's gradient from candle's backward still carries the op graph of
+                    // the step that produced it (candle detaches only non-variable nodes); moments
+                    // built from it would chain every step's graph and never free them.
                     let g = g
+                        .detach()
                         .to_dtype(s.m.dtype())
                         .with_ctx(|| format!("gradient of `{name}`"))?;
                     let m = ((&s.m * beta1)? + (&g * (1.0 - beta1))?)
@@ -167,8 +171,8 @@ impl Adam {
             s.param
                 .set(&p)
                 .with_ctx(|| format!("Adam update of `{name}`"))?;
-            s.m = m;
-            s.v = v;
+            s.m = m.detach();
+            s.v = v.detach();
         }
         self.step = t;
         Ok(())
@@ -216,8 +220,8 @@ impl Adam {
             restored.push((get("m")?, get("v")?));
         }
         for (s, (m, v)) in self.slots.iter_mut().zip(restored) {
-            s.m = m;
-            s.v = v;
+            s.m = m.detach();
+            s.v = v.detach();
         }
         self.step = step;
         Ok(())
