@@ -7,6 +7,7 @@ mod envargs;
 mod learner;
 mod plot;
 mod remote_env;
+mod shutdown;
 mod sim_commands;
 mod sim_service;
 mod train_cmd;

@@ -600,35 +600,6 @@ where
         .context("the gRPC server failed")
 }
 
-/// Completes on Ctrl-C or (on Unix) SIGTERM.
-async fn shutdown_signal() {
-    let ctrl_c = async {
-        if let Err(e) = tokio::signal::ctrl_c().await {
-            tracing::warn!("cannot listen for Ctrl-C: {e}");
-            std::future::pending::<()>().await;
-        }
-    };
-    #[cfg(unix)]
-    let terminate = async {
-        use tokio::signal::unix::{signal, SignalKind};
-        match signal(SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(e) => {
-                tracing::warn!("cannot listen for SIGTERM: {e}");
-                std::future::pending::<()>().await;
-            }
-        }
-    };
-    #[cfg(not(unix))]
-    let terminate = std::future::pending::<()>();
-    tokio::select! {
-        _ = ctrl_c => {}
-        _ = terminate => {}
-    }
-}
-
 /// `gyro-server sim`: binds, prints `gyro-server sim listening on http://ADDR`, serves until
 /// Ctrl-C or SIGTERM (then waits up to 10 s for open calls).
 pub fn run(args: SimArgs) -> anyhow::Result<()> {
@@ -647,7 +618,7 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
         tracing::info!(%addr, ?config, "sim service ready");
         let (stop_tx, stop_rx) = watch::channel(false);
         tokio::spawn(async move {
-            shutdown_signal().await;
+            crate::shutdown::signal().await;
             stop_tx.send_replace(true);
         });
         let mut stop = stop_rx.clone();

@@ -177,35 +177,6 @@ where
     Ok(())
 }
 
-/// Completes on Ctrl-C or (on Unix) SIGTERM.
-pub async fn shutdown_signal() {
-    let ctrl_c = async {
-        if let Err(e) = tokio::signal::ctrl_c().await {
-            tracing::warn!("cannot listen for Ctrl-C: {e}");
-            std::future::pending::<()>().await;
-        }
-    };
-    #[cfg(unix)]
-    let terminate = async {
-        use tokio::signal::unix::{signal, SignalKind};
-        match signal(SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(e) => {
-                tracing::warn!("cannot listen for SIGTERM: {e}");
-                std::future::pending::<()>().await;
-            }
-        }
-    };
-    #[cfg(not(unix))]
-    let terminate = std::future::pending::<()>();
-    tokio::select! {
-        _ = ctrl_c => {}
-        _ = terminate => {}
-    }
-}
-
 /// Serves until `shutdown` (or a signal) and then gives open calls and run threads
 /// [`SHUTDOWN_GRACE`] to finish.
 pub async fn serve_until<F>(
@@ -222,7 +193,7 @@ where
     tokio::spawn(async move {
         tokio::select! {
             _ = shutdown => {}
-            _ = shutdown_signal() => {}
+            _ = crate::shutdown::signal() => {}
         }
         tx.send_replace(true);
     });
