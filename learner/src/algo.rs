@@ -8,8 +8,11 @@ use std::path::Path;
 
 use gyro_sim::{Policy, PolicyInput, SimError, ACT_DIM};
 
-use crate::error::Result;
+use candle_core::{DType, Device, Tensor};
+
+use crate::error::{ensure, Context, Result};
 use crate::replay::Batch;
+use crate::rng::normal;
 use crate::rng::RunRng;
 
 /// One telemetry value: a `group/name` key (`train/critic_loss`, `trqam/lambda`, …) and its value.
@@ -45,6 +48,38 @@ pub trait Algorithm: Send {
     fn save(&self, dir: &Path) -> Result<()>;
     /// Restores what [`Algorithm::save`] wrote.
     fn load(&mut self, dir: &Path) -> Result<()>;
+}
+
+/// The acting step every policy with a latent noise input shares: checks the shapes, builds the
+/// observation tensor, draws the noise (N(0, I) when exploring, 0 — a deterministic function of
+/// s, for evaluation — otherwise), runs `policy(s, noise)` and copies the actions out.
+pub fn act_with_noise(
+    observations: &[f32],
+    actions: &mut [f32],
+    (obs_dim, act_dim): (usize, usize),
+    rng: &mut RunRng,
+    explore: bool,
+    policy: impl FnOnce(&Tensor, &Tensor) -> Result<Tensor>,
+) -> Result<()> {
+    let n = observations.len() / obs_dim;
+    ensure!(
+        observations.len() == n * obs_dim && actions.len() == n * act_dim,
+        "{} observation values and {} action slots",
+        observations.len(),
+        actions.len()
+    );
+    let s = Tensor::from_slice(observations, (n, obs_dim), &Device::Cpu).ctx("observations")?;
+    let noise = if explore {
+        normal(rng, (n, act_dim), DType::F32, &Device::Cpu)?
+    } else {
+        Tensor::zeros((n, act_dim), DType::F32, &Device::Cpu).ctx("zero noise")?
+    };
+    let a: Vec<f32> = policy(&s, &noise)?
+        .flatten_all()
+        .and_then(|a| a.to_vec1())
+        .ctx("actions")?;
+    actions.copy_from_slice(&a);
+    Ok(())
 }
 
 /// An algorithm acting deterministically in the simulator (evaluation), with its own seeded RNG

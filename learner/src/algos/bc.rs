@@ -4,16 +4,16 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::DType;
 use serde::{Deserialize, Serialize};
 
-use crate::algo::{Algorithm, Metric};
+use crate::algo::{act_with_noise, Algorithm, Metric};
 use crate::error::{ensure, invalid, Context, Result};
 use crate::flow::{bc_loss_sampled, FlowConfig, FlowPolicy};
 use crate::optim::{clip_grad_norm, Adam, AdamConfig};
 use crate::params::ParamStore;
 use crate::replay::Batch;
-use crate::rng::{normal, RunRng};
+use crate::rng::RunRng;
 
 /// BC hyperparameters (spec §0–§1 defaults; 256×3 GELU velocity field, K = 10).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -168,28 +168,10 @@ impl Algorithm for Bc {
         rng: &mut RunRng,
         explore: bool,
     ) -> Result<()> {
-        let (od, ad) = (self.config.flow.obs_dim, self.config.flow.act_dim);
-        let n = observations.len() / od;
-        ensure!(
-            observations.len() == n * od && actions.len() == n * ad,
-            "{} observation values and {} action slots",
-            observations.len(),
-            actions.len()
-        );
-        let s = Tensor::from_slice(observations, (n, od), &Device::Cpu).ctx("observations")?;
-        let x0 = if explore {
-            normal(rng, (n, ad), DType::F32, &Device::Cpu)?
-        } else {
-            Tensor::zeros((n, ad), DType::F32, &Device::Cpu).ctx("x₀ = 0")?
-        };
-        let a: Vec<f32> = self
-            .policy
-            .act(&s, &x0)?
-            .flatten_all()
-            .and_then(|a| a.to_vec1())
-            .ctx("actions")?;
-        actions.copy_from_slice(&a);
-        Ok(())
+        let dims = (self.config.flow.obs_dim, self.config.flow.act_dim);
+        act_with_noise(observations, actions, dims, rng, explore, |s, x0| {
+            self.policy.act(s, x0)
+        })
     }
 
     fn save(&self, dir: &Path) -> Result<()> {

@@ -19,7 +19,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::algo::{Algorithm, Metric};
+use crate::algo::{act_with_noise, Algorithm, Metric};
 use crate::algos::common::{scalar, set_config_field, td_loss, TdInputs};
 use crate::error::{ensure, invalid, Context, Result};
 use crate::flow::{bc_loss_sampled, clip_action, sample_actions, FlowConfig, FlowPolicy};
@@ -266,26 +266,9 @@ impl Algorithm for Fql {
         rng: &mut RunRng,
         explore: bool,
     ) -> Result<()> {
-        let n = observations.len() / OBS;
-        ensure!(
-            observations.len() == n * OBS && actions.len() == n * ACT,
-            "{} observation values and {} action slots",
-            observations.len(),
-            actions.len()
-        );
-        let s = Tensor::from_slice(observations, (n, OBS), &Device::Cpu).ctx("observations")?;
-        let z = if explore {
-            normal(rng, (n, ACT), DType::F32, &Device::Cpu)?
-        } else {
-            Tensor::zeros((n, ACT), DType::F32, &Device::Cpu).ctx("z = 0")?
-        };
-        let a: Vec<f32> = self
-            .act_tensor(&s, &z)?
-            .flatten_all()
-            .and_then(|a| a.to_vec1())
-            .ctx("actions")?;
-        actions.copy_from_slice(&a);
-        Ok(())
+        act_with_noise(observations, actions, (OBS, ACT), rng, explore, |s, z| {
+            self.act_tensor(s, z)
+        })
     }
 
     fn save(&self, dir: &Path) -> Result<()> {
