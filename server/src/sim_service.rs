@@ -51,7 +51,7 @@ const SESSION_BUFFER: usize = 64;
 #[derive(Args, Debug, Clone)]
 pub struct SimArgs {
     /// Address to listen on (port 0: any free port; the chosen address is printed on stdout).
-    #[arg(long, default_value = "127.0.0.1:50051")]
+    #[arg(long, env = "GYRO_SIM_LISTEN", default_value = "127.0.0.1:50051")]
     pub listen: SocketAddr,
     /// Largest number of instances in one batch.
     #[arg(long, default_value_t = DEFAULT_MAX_INSTANCES)]
@@ -64,7 +64,7 @@ pub struct SimArgs {
     pub max_total_instances: usize,
     /// Threads stepping each batch: 1 steps on one thread, k > 1 on a pool of k per batch, 0 on
     /// a pool shared by all batches (one thread per core).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, env = "GYRO_SIM_BATCH_THREADS", default_value_t = 1)]
     pub batch_threads: usize,
     /// Largest gRPC message received or sent, in bytes (must fit a max-instances step).
     #[arg(long, default_value_t = DEFAULT_MAX_MESSAGE_BYTES)]

@@ -43,24 +43,25 @@ const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
 pub struct LearnerArgs {
     /// gRPC address (gyro.learner.v1.Learner, health, reflection). Port 0: any free port; the
     /// chosen address is printed on stdout.
-    #[arg(long, default_value = "127.0.0.1:50052")]
+    #[arg(long, env = "GYRO_LEARNER_LISTEN", default_value = "127.0.0.1:50052")]
     pub listen: SocketAddr,
     /// HTTP address (JSON API, Server-Sent Events, /metrics, dashboard). Port 0: any free port.
-    #[arg(long, default_value = "127.0.0.1:8080")]
+    #[arg(long, env = "GYRO_HTTP", default_value = "127.0.0.1:8080")]
     pub http: SocketAddr,
     /// Data directory: runs.sqlite (runs and metrics), runs/ID/ (checkpoints, reports),
     /// datasets/ (dataset files runs may name).
-    #[arg(long, default_value = "gyro-data")]
+    #[arg(long, env = "GYRO_DATA", default_value = "gyro-data")]
     pub data: PathBuf,
     /// Require `Authorization: Bearer TOKEN` on every change (HTTP POST, gRPC StartRun/StopRun).
     #[arg(long, env = "GYRO_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
     /// Runs trained at once; further runs wait as `queued`.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, env = "GYRO_MAX_RUNS", default_value_t = 2)]
     pub max_runs: usize,
     /// Run every run's online phase on these simulator servers (`gyro-server sim`; repeat for
-    /// several, instances are sharded across them with failover) instead of in process.
-    #[arg(long = "sim", value_name = "URL")]
+    /// several, or give a comma-separated list; instances are sharded across them with failover)
+    /// instead of in process.
+    #[arg(long = "sim", value_name = "URL", env = "GYRO_SIMS", value_delimiter = ',')]
     pub sim: Vec<String>,
 }
 
