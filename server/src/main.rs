@@ -4,6 +4,7 @@ mod bench;
 mod compare_cmd;
 mod dataset_cmd;
 mod envargs;
+mod health_cmd;
 mod learner;
 mod plot;
 mod remote_env;
@@ -50,6 +51,9 @@ enum Command {
     /// Measure throughput.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Probe a running server's health (gRPC health service, HTTP /healthz): exit status 0 when
+    /// healthy, 1 when not. For container health checks.
+    Health(health_cmd::HealthArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -70,6 +74,7 @@ fn main() -> std::process::ExitCode {
         Command::Dataset(args) => dataset_cmd::run(args),
         Command::Train(args) => train_cmd::run(args),
         Command::Compare(args) => compare_cmd::run(args),
+        Command::Health(args) => return health_cmd::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
