@@ -135,7 +135,9 @@ fn check_http(url: &str, timeout: Duration) -> anyhow::Result<String> {
         (None, Some(e)) => return Err(e).with_context(|| format!("cannot connect to {hostport}")),
         (None, None) => bail!("{hostport} resolves to no address"),
     };
-    let left = deadline.saturating_duration_since(Instant::now()).max(Duration::from_millis(100));
+    let left = deadline
+        .saturating_duration_since(Instant::now())
+        .max(Duration::from_millis(100));
     stream.set_read_timeout(Some(left))?;
     stream.set_write_timeout(Some(left))?;
     write!(

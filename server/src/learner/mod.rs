@@ -61,7 +61,12 @@ pub struct LearnerArgs {
     /// Run every run's online phase on these simulator servers (`gyro-server sim`; repeat for
     /// several, or give a comma-separated list; instances are sharded across them with failover)
     /// instead of in process.
-    #[arg(long = "sim", value_name = "URL", env = "GYRO_SIMS", value_delimiter = ',')]
+    #[arg(
+        long = "sim",
+        value_name = "URL",
+        env = "GYRO_SIMS",
+        value_delimiter = ','
+    )]
     pub sim: Vec<String>,
 }
 
