@@ -14,17 +14,20 @@
 //! | [`transitions`] | the column layout of transitions and the autoreset rule for env steps |
 //! | [`replay`] | [`ReplayBuffer`]: ring buffer, seeded uniform minibatches, exact save/restore |
 //! | [`dataset`] | [`Dataset`]: the offline safetensors format, validated loading, atomic writes |
+//! | [`actors`] | remote actors: the online phase's experience source ([`actors::ActorMode`]) and the hook the loop serves them through |
 //! | [`algo`] | the [`algo::Algorithm`] trait the training loop drives, and its evaluation adapter |
 //! | [`algos`] | the algorithms, one file each (BC, QAM, TRQAM, …) |
 //! | [`train`] | the shared training loop: offline and online phases, evaluation, metric events, exact checkpoints |
 //! | [`env`] | [`env::EnvSource`]: the trait every environment source (local or remote) implements |
 //! | [`datagen`] | the named offline datasets (`fl-expert`, `fl-noisy`, `random`, `mixed`) and their generator |
 //! | [`flow`] | [`FlowPolicy`]: velocity field, Euler ODE sampler, flow-matching loss L_BC |
+//! | [`tensorboard`] | TensorBoard event files (TFRecord framing, scalar summaries) and their sink |
 //!
 //! Conventions: tensors are row-major `[B, …]`; ensembles put members first, `[E, B, …]`.
 //! Parameters are F32 in training and F64 in gradient checks (everything is dtype-generic).
 //! Environments are reached only through the `gyro-sim` crate.
 
+pub mod actors;
 pub mod algo;
 pub mod algos;
 pub mod datagen;
@@ -39,6 +42,7 @@ pub mod optim;
 pub mod params;
 pub mod replay;
 pub mod rng;
+pub mod tensorboard;
 pub mod train;
 pub mod transitions;
 

@@ -5,6 +5,11 @@
 //! Step counter: the loop counts *updates* (`step` of every metric event); online, each batched
 //! environment step adds N environment steps (`perf/env_steps`). Evaluation runs on its own
 //! seeded instances (the protocol's default seed), never on the training environments.
+//!
+//! Between updates (and environment steps) the loop lends the algorithm and the replay buffer to
+//! an optional [`ActorHub`], which answers remote actors' action requests and adds the
+//! transitions they push; with [`ActorMode::Remote`] those transitions are the online phase's
+//! only experience (see [`crate::actors`]).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -15,6 +20,7 @@ use gyro_sim::{EnvConfig, ACT_DIM};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::actors::{ActorHub, ActorMode, REMOTE_POLL};
 use crate::algo::{AlgoPolicy, Algorithm, Metric};
 use crate::dataset::Dataset;
 use crate::env::EnvSource;
@@ -51,6 +57,9 @@ pub struct TrainConfig {
     pub log_every: u64,
     pub seed: u64,
     pub env: EnvConfig,
+    /// Where online experience comes from: the run's own environments or remote actors.
+    #[serde(default)]
+    pub actors: ActorMode,
 }
 
 impl Default for TrainConfig {
@@ -71,6 +80,7 @@ impl Default for TrainConfig {
             log_every: 100,
             seed: 0,
             env: EnvConfig::default(),
+            actors: ActorMode::Local,
         }
     }
 }
@@ -102,6 +112,10 @@ impl TrainConfig {
             "evaluation needs ≥ 1 trial"
         );
         ensure!(self.log_every >= 1, "log_every must be ≥ 1");
+        ensure!(
+            self.actors == ActorMode::Local || self.online_steps > 0,
+            "actors=remote needs online_steps > 0 (the budget remote actors' transitions fill)"
+        );
         self.env
             .validate()
             .map_err(|e| invalid(format!("env: {e}")))
@@ -122,6 +136,22 @@ pub struct MetricEvent {
 /// Where metric events go (a JSONL file, the run store, a progress bar…).
 pub trait MetricSink {
     fn record(&mut self, events: &[MetricEvent]) -> Result<()>;
+}
+
+impl<T: MetricSink + ?Sized> MetricSink for &mut T {
+    fn record(&mut self, events: &[MetricEvent]) -> Result<()> {
+        (**self).record(events)
+    }
+}
+
+/// Records every event in two sinks, the first first (e.g. a JSONL file and TensorBoard).
+pub struct TeeSink<A, B>(pub A, pub B);
+
+impl<A: MetricSink, B: MetricSink> MetricSink for TeeSink<A, B> {
+    fn record(&mut self, events: &[MetricEvent]) -> Result<()> {
+        self.0.record(events)?;
+        self.1.record(events)
+    }
 }
 
 /// Counters and RNG state that, with the algorithm and replay, make a checkpoint exact.
@@ -180,6 +210,9 @@ pub struct Trainer<'a> {
     /// updates planned); returning `false` stops the run with [`LearnerError::Cancelled`] (the
     /// latest checkpoint stays complete: checkpoints are written atomically).
     pub progress: &'a mut dyn FnMut(u64, u64) -> bool,
+    /// Served between updates and environment steps: remote actors' action requests and pushed
+    /// transitions. Required when `config.actors` is [`ActorMode::Remote`].
+    pub actors: Option<&'a mut dyn ActorHub>,
 }
 
 /// Events of an evaluation report under `eval/…` keys.
@@ -267,14 +300,20 @@ impl Trainer<'_> {
         let total_updates = cfg.offline_steps + cfg.online_steps * cfg.updates_per_step as u64;
         let mut window = Window::default();
         let device = Device::Cpu;
+        let remote = cfg.actors == ActorMode::Remote;
+        ensure!(
+            !remote || self.actors.is_some(),
+            "actors=remote needs a hub that receives remote actors' transitions (the learner service)"
+        );
         let after_update = |this: &mut Self,
                             state: &mut LoopState,
-                            replay: &ReplayBuffer,
+                            replay: &mut ReplayBuffer,
                             window: &mut Window|
          -> Result<()> {
             if !(this.progress)(state.updates, total_updates) {
                 return Err(LearnerError::Cancelled);
             }
+            state.env_steps += this.serve_actors(replay, state.updates, None)? as u64;
             let t = now(&started);
             if state.updates.is_multiple_of(cfg.log_every) {
                 let mut events = window.drain(state.updates, t);
@@ -284,6 +323,14 @@ impl Trainer<'_> {
                     step: state.updates,
                     time: t,
                 });
+                if remote {
+                    events.push(MetricEvent {
+                        key: "actors/transitions".into(),
+                        value: state.env_steps as f64,
+                        step: state.updates,
+                        time: t,
+                    });
+                }
                 this.sink.record(&events)?;
             }
             if cfg.eval_every > 0
@@ -340,10 +387,43 @@ impl Trainer<'_> {
             let m = self.algo.update(&batch, &mut state.rng)?;
             window.add(&m);
             state.updates += 1;
-            after_update(self, &mut state, &replay, &mut window)?;
+            after_update(self, &mut state, &mut replay, &mut window)?;
         }
-        // Online phase.
-        if cfg.online_steps > 0 {
+        // Online phase, fed by remote actors.
+        if cfg.online_steps > 0 && remote {
+            let per_step = cfg.num_envs as u64;
+            let received_started = Instant::now();
+            let received_at_start = state.env_steps;
+            while state.online_batched_steps < cfg.online_steps {
+                if !(self.progress)(state.updates, total_updates) {
+                    return Err(LearnerError::Cancelled);
+                }
+                let added = self.serve_actors(&mut replay, state.updates, Some(REMOTE_POLL))?;
+                state.env_steps += added as u64;
+                let secs = received_started.elapsed().as_secs_f64();
+                if added > 0 && secs > 0.0 {
+                    let rate = (state.env_steps - received_at_start) as f64 / secs;
+                    window.add(&[("perf/env_steps_per_s".to_string(), rate)]);
+                }
+                while state.online_batched_steps < cfg.online_steps
+                    && state.env_steps >= (state.online_batched_steps + 1) * per_step
+                {
+                    state.online_batched_steps += 1;
+                    if replay.len() < cfg.batch_size {
+                        continue;
+                    }
+                    for _ in 0..cfg.updates_per_step {
+                        let batch = replay.sample(cfg.batch_size, &mut state.rng, &device)?;
+                        let m = self.algo.update(&batch, &mut state.rng)?;
+                        window.add(&m);
+                        state.updates += 1;
+                        after_update(self, &mut state, &mut replay, &mut window)?;
+                    }
+                }
+            }
+        }
+        // Online phase on the run's own environments.
+        if cfg.online_steps > 0 && !remote {
             let env = env.ok_or_else(|| invalid("online steps need an environment source"))?;
             ensure!(
                 env.len() == cfg.num_envs,
@@ -368,6 +448,7 @@ impl Trainer<'_> {
                 if !(self.progress)(state.updates, total_updates) {
                     return Err(LearnerError::Cancelled);
                 }
+                self.serve_actors(&mut replay, state.updates, None)?;
                 let out = env.step(&actions)?;
                 replay.push_env_step(&obs, &actions, out)?;
                 for (i, ret) in returns.iter_mut().enumerate() {
@@ -397,7 +478,7 @@ impl Trainer<'_> {
                     let m = self.algo.update(&batch, &mut state.rng)?;
                     window.add(&m);
                     state.updates += 1;
-                    after_update(self, &mut state, &replay, &mut window)?;
+                    after_update(self, &mut state, &mut replay, &mut window)?;
                 }
             }
         }
@@ -409,6 +490,14 @@ impl Trainer<'_> {
             step: state.updates,
             time: t,
         });
+        if remote {
+            events.push(MetricEvent {
+                key: "actors/transitions".into(),
+                value: state.env_steps as f64,
+                step: state.updates,
+                time: t,
+            });
+        }
         events.push(MetricEvent {
             key: "perf/updates_per_s".into(),
             value: state.updates as f64 / t.max(1e-9),
@@ -422,6 +511,20 @@ impl Trainer<'_> {
         self.sink
             .record(&eval_events(&report, state.updates, now(&started)))?;
         Ok(report)
+    }
+
+    /// Lends the algorithm and the replay to the actor hub, if there is one; returns the
+    /// transitions it added.
+    fn serve_actors(
+        &mut self,
+        replay: &mut ReplayBuffer,
+        updates: u64,
+        wait: Option<std::time::Duration>,
+    ) -> Result<usize> {
+        match self.actors.as_deref_mut() {
+            Some(hub) => hub.serve(&mut *self.algo, replay, updates, wait),
+            None => Ok(0),
+        }
     }
 
     /// Writes `DIR/step-N/` atomically: a temporary directory renamed into place when complete.
@@ -579,6 +682,7 @@ mod tests {
             sink: &mut sink,
             checkpoint_dir: Some(a_dir.clone()),
             progress: &mut progress,
+            actors: None,
         }
         .run(Some(&dataset), None, None)
         .unwrap();
@@ -596,6 +700,7 @@ mod tests {
             sink: &mut sink_b,
             checkpoint_dir: Some(b_dir.clone()),
             progress: &mut progress,
+            actors: None,
         }
         .run(Some(&dataset), None, Some(&a_dir.join("step-000000020")))
         .unwrap();
@@ -617,11 +722,106 @@ mod tests {
             sink: &mut Memory(vec![]),
             checkpoint_dir: None,
             progress: &mut progress,
+            actors: None,
         }
         .run(Some(&dataset), None, Some(&ckpt))
         .unwrap_err();
         assert!(err.to_string().contains("replay"), "{err}");
         std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// A hub that plays a remote actor: each call steps its own env with the run's policy and
+    /// pushes the transitions.
+    struct ActorInHub {
+        env: LocalEnv,
+        obs: Vec<f32>,
+        rng: RunRng,
+        calls: usize,
+    }
+
+    impl ActorHub for ActorInHub {
+        fn serve(
+            &mut self,
+            algo: &mut dyn Algorithm,
+            replay: &mut ReplayBuffer,
+            _updates: u64,
+            wait: Option<std::time::Duration>,
+        ) -> Result<usize> {
+            self.calls += 1;
+            if wait.is_none() {
+                return Ok(0);
+            }
+            let mut actions = vec![0.0; self.env.len() * ACT_DIM];
+            algo.act(&self.obs, &mut actions, &mut self.rng, true)?;
+            let out = self.env.step(&actions)?;
+            let added = replay.push_env_step(&self.obs, &actions, out)?;
+            self.obs.copy_from_slice(&out.observations);
+            Ok(added)
+        }
+    }
+
+    #[test]
+    fn remote_online_phase_updates_as_transitions_arrive() {
+        let mut algo = small_bc(4);
+        let mut sink = Memory(vec![]);
+        let mut env = LocalEnv::new(EnvConfig::default(), 4, 6, 1).unwrap();
+        let obs = env.reset().unwrap().observations.clone();
+        let mut hub = ActorInHub {
+            env,
+            obs,
+            rng: seeded(9),
+            calls: 0,
+        };
+        let mut progress = |_: u64, _: u64| true;
+        let cfg = TrainConfig {
+            offline_steps: 0,
+            online_steps: 30,
+            num_envs: 8,
+            updates_per_step: 2,
+            checkpoint_every: 0,
+            actors: ActorMode::Remote,
+            ..config()
+        };
+        // Without a hub the run cannot start.
+        let err = Trainer {
+            config: cfg.clone(),
+            algo: &mut algo,
+            sink: &mut sink,
+            checkpoint_dir: None,
+            progress: &mut progress,
+            actors: None,
+        }
+        .run(None, None, None)
+        .unwrap_err();
+        assert!(err.to_string().contains("actors=remote"), "{err}");
+        Trainer {
+            config: cfg,
+            algo: &mut algo,
+            sink: &mut sink,
+            checkpoint_dir: None,
+            progress: &mut progress,
+            actors: Some(&mut hub),
+        }
+        .run(None, None, None)
+        .unwrap();
+        // 30 budget steps of 8 transitions: the hub's 4-env steps give 4 each (minus resets),
+        // so about 60 serving calls fill it; every full 8 brings 2 updates once 32 are stored.
+        let last = |key: &str| {
+            sink.0
+                .iter()
+                .rfind(|e| e.key == key)
+                .map(|e| (e.step, e.value))
+                .unwrap()
+        };
+        let (step, received) = last("actors/transitions");
+        assert!(received >= 240.0, "{received}");
+        let (final_step, size) = last("replay/size");
+        assert!(size >= 240.0 && size <= received, "{size}");
+        // Budget steps before the replay holds a batch (32) make no updates: the first 3 (8, 16
+        // and 24 stored).
+        assert_eq!(final_step, (30 - 3) * 2);
+        assert!(step <= final_step);
+        assert!(hub.calls > 60, "{}", hub.calls);
     }
 
     #[test]
@@ -644,6 +844,7 @@ mod tests {
             sink: &mut sink,
             checkpoint_dir: None,
             progress: &mut progress,
+            actors: None,
         }
         .run(None, Some(&mut env), None)
         .unwrap();
