@@ -23,7 +23,9 @@ limit=${GYRO_CLUSTER_TEST_LIMIT:-420}
 if [ -z "${GYRO_CLUSTER_TEST_INNER:-}" ]; then
     # The whole test under one time limit; on expiry the inner script gets SIGTERM and cleans up.
     export GYRO_CLUSTER_TEST_INNER=1
-    exec timeout --kill-after=60 "$limit" "$0" "$@"
+    # The docker commands below run under `timeout --foreground` in the script's process group,
+    # so the signal stops the one running at once; the cleanup then gets up to 90 s.
+    exec timeout --kill-after=90 "$limit" "$0" "$@"
 fi
 
 build=
@@ -37,7 +39,10 @@ for a in "$@"; do
 done
 
 start=$SECONDS
-log() { printf '[cluster-test %3ds] %s\n' "$((SECONDS - start))" "$*" >&2; }
+# Progress goes to fd 3 (the script's stderr): a trap runs with the redirections of the command it
+# interrupted, which may point at /dev/null.
+exec 3>&2
+log() { printf '[cluster-test %3ds] %s\n' "$((SECONDS - start))" "$*" >&3; }
 fail() { log "FAIL: $*"; exit 1; }
 
 if docker compose version >/dev/null 2>&1; then
@@ -62,12 +67,14 @@ export GYRO_HTTP_PORT GYRO_GRPC_PORT GYRO_PROMETHEUS_PORT
 http=http://127.0.0.1:$GYRO_HTTP_PORT
 prom=http://127.0.0.1:$GYRO_PROMETHEUS_PORT
 
-compose() { timeout 120 "${compose_cmd[@]}" -p "$project" -f deploy/docker-compose.yml "$@"; }
+t() { timeout --foreground "$@"; }
+compose() { t 120 "${compose_cmd[@]}" -p "$project" -f deploy/docker-compose.yml "$@" </dev/null; }
 cid() { compose ps -q "$1"; }
 
 cleanup() {
     local rc=$?
     trap - EXIT INT TERM
+    exec 1>&3 2>&3
     if [ "$rc" != 0 ]; then
         log "failed (exit $rc); logs of the cluster:"
         compose logs --no-color --tail=40 2>&1 || true
@@ -75,7 +82,7 @@ cleanup() {
     log "tearing down project $project"
     compose down -v --remove-orphans >/dev/null 2>&1 || true
     if [ "$keep_images" = 0 ]; then
-        timeout 60 docker rmi "gyro-server:$tag" "gyroctl:$tag" "gyro-prometheus:$tag" >/dev/null 2>&1 || true
+        t 60 docker rmi "gyro-server:$tag" "gyroctl:$tag" "gyro-prometheus:$tag" >/dev/null 2>&1 || true
     fi
     log "done in $((SECONDS - start)) s: $([ "$rc" = 0 ] && echo PASS || echo FAIL)"
     exit "$rc"
@@ -97,7 +104,7 @@ print(*(r[k] for k in sys.argv[2:]))' "$body" "$@"
 wait_healthy() { # SERVICE SECONDS
     local deadline=$((SECONDS + $2)) state
     while :; do
-        state=$(timeout 10 docker inspect -f '{{.State.Health.Status}}' "$(cid "$1")" 2>/dev/null || echo missing)
+        state=$(t 10 docker inspect -f '{{.State.Health.Status}}' "$(cid "$1")" 2>/dev/null || echo missing)
         [ "$state" = healthy ] && return 0
         [ "$SECONDS" -lt "$deadline" ] || fail "$1 is not healthy after $2 s (state: $state)"
         sleep 1
@@ -105,7 +112,7 @@ wait_healthy() { # SERVICE SECONDS
 }
 
 log "building images gyro-server:$tag gyroctl:$tag gyro-prometheus:$tag"
-timeout 600 deploy/build-images.sh --tag "$tag" $build
+t 600 deploy/build-images.sh --tag "$tag" $build
 
 log "compose up (project $project, ${compose_cmd[*]}; http $GYRO_HTTP_PORT, grpc $GYRO_GRPC_PORT, prometheus $GYRO_PROMETHEUS_PORT)"
 compose up -d >/dev/null 2>&1 || { compose up -d; fail "compose up"; }
@@ -195,7 +202,7 @@ grep -q "resuming $run_id" <<<"$learner_logs" ||
 resumed_from=$(grep "resuming" <<<"$learner_logs" | grep "$run_id" |
     grep -o 'step=[0-9]*' | tail -1 | cut -d= -f2)
 [ -n "$resumed_from" ] || fail "no 'resuming … step=N' line in the learner's log"
-checkpoints=$(timeout 30 docker cp "$(cid learner):/data/runs/$run_id/checkpoints" - | tar -t |
+checkpoints=$(t 30 docker cp "$(cid learner):/data/runs/$run_id/checkpoints" - | tar -t |
     sed -n 's|^checkpoints/step-0*\([0-9][0-9]*\)/$|\1|p' | sort -n | tr '\n' ' ')
 grep -qw "$resumed_from" <<<"$checkpoints" || fail "resumed from step $resumed_from, not a checkpoint on the volume ($checkpoints)"
 [ "$resumed_from" -gt 0 ] && [ $((before - resumed_from)) -lt 1000 ] ||
