@@ -15,6 +15,9 @@ pub enum BenchCommand {
     Sim(SimBenchArgs),
     /// Updates per second of an algorithm on synthetic batches (after a warm-up).
     Learner(LearnerBenchArgs),
+    /// A bounded load test of a learner's HTTP API on loopback: requests/s and latency
+    /// percentiles of GET /api/runs, /api/runs/{id}, /metrics and /healthz.
+    Http(crate::bench_http::HttpBenchArgs),
 }
 
 #[derive(Args, Debug)]
@@ -90,6 +93,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Sim(args) => sim(args),
         BenchCommand::Learner(args) => learner(args),
+        BenchCommand::Http(args) => crate::bench_http::run(args),
     }
 }
 

@@ -1,20 +1,12 @@
 //! `gyro-server`: the gyroscope simulation-and-training server and its headless commands.
 
-mod bench;
-mod compare_cmd;
-mod dataset_cmd;
-mod envargs;
 mod health_cmd;
-mod learner;
-mod plot;
-mod remote_env;
-mod shutdown;
-mod sim_commands;
-mod sim_service;
-mod train_cmd;
-mod up;
 
 use clap::{Parser, Subcommand};
+// The commands live in the library (src/lib.rs), which the fuzz targets and tests link too.
+use gyro_server::{
+    bench, compare_cmd, dataset_cmd, learner, sim_commands, sim_service, train_cmd, up,
+};
 
 /// The gyroscope simulation-and-training server.
 ///

@@ -504,6 +504,39 @@ impl Drop for SessionBatches {
     }
 }
 
+/// A `Session` stream without the network: requests go straight to [`SimService`]'s session
+/// handler, in order, exactly as the gRPC stream applies them; the batches it creates close when
+/// it is dropped. For tests and fuzzing of the request path (see `request_check`).
+pub struct LocalSession {
+    service: SimService,
+    owned: SessionBatches,
+}
+
+impl LocalSession {
+    /// A session on a new service with these limits (call [`SimConfig::validate`] first).
+    pub fn new(config: SimConfig) -> LocalSession {
+        let service = SimService::new(config);
+        LocalSession {
+            owned: SessionBatches {
+                service: service.clone(),
+                ids: HashSet::new(),
+            },
+            service,
+        }
+    }
+
+    /// Answers one request as the stream would (errors in-band). Large batches step on tokio's
+    /// blocking pool, so call it inside a tokio runtime.
+    pub async fn request(&mut self, req: pb::SessionRequest) -> pb::SessionResponse {
+        self.service.session_request(req, &mut self.owned).await
+    }
+
+    /// Instances held by open batches on this session's service.
+    pub fn instances(&self) -> usize {
+        lock(&self.service.inner.registry).instances
+    }
+}
+
 type SessionStream = Pin<Box<dyn Stream<Item = Result<pb::SessionResponse, Status>> + Send>>;
 
 #[tonic::async_trait]

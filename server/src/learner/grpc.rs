@@ -84,7 +84,7 @@ pub fn status(e: ApiError) -> Status {
     }
 }
 
-fn spec_from_pb(s: pb::RunSpec) -> RunSpec {
+pub(crate) fn spec_from_pb(s: pb::RunSpec) -> RunSpec {
     RunSpec {
         algo: s.algo,
         dataset: Some(s.dataset).filter(|d| !d.trim().is_empty()),
