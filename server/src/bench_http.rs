@@ -69,7 +69,14 @@ struct HttpBenchReport {
     run_id: String,
     run_status: String,
     total: LatencySummary,
-    endpoints: Vec<(String, LatencySummary)>,
+    endpoints: Vec<EndpointSummary>,
+}
+
+#[derive(Serialize)]
+struct EndpointSummary {
+    endpoint: String,
+    #[serde(flatten)]
+    summary: LatencySummary,
 }
 
 /// The nearest-rank `q` quantile (0 < q ≤ 1) of sorted values.
@@ -358,11 +365,14 @@ pub fn run(args: HttpBenchArgs) -> anyhow::Result<()> {
             .await;
         }
         let total = summarize(per.concat(), errors.iter().sum(), measured);
-        let endpoints: Vec<(String, LatencySummary)> = names
+        let endpoints: Vec<EndpointSummary> = names
             .iter()
             .zip(per)
             .zip(&errors)
-            .map(|((n, ns), &e)| (n.to_string(), summarize(ns, e, measured)))
+            .map(|((n, ns), &e)| EndpointSummary {
+                endpoint: n.to_string(),
+                summary: summarize(ns, e, measured),
+            })
             .collect();
         let report = HttpBenchReport {
             url: args.url.clone(),
@@ -392,7 +402,7 @@ pub fn run(args: HttpBenchArgs) -> anyhow::Result<()> {
             let rows = report
                 .endpoints
                 .iter()
-                .map(|(n, s)| (n.as_str(), s))
+                .map(|e| (e.endpoint.as_str(), &e.summary))
                 .chain([("all", &report.total)]);
             for (n, s) in rows {
                 println!(
