@@ -10,12 +10,15 @@
 //! ```
 //!
 //! with `masked(c) = ((c >> 15) | (c << 17)) + 0xa282ead8` (wrapping), CRC32C = Castagnoli. The
-//! data of each record is a serialized `tensorflow.Event` ([`proto::Event`]): the first one carries
+//! data of each record is a serialized `tensorflow.Event` ([`proto::Event`], field numbers as in
+//! TensorFlow's `event.proto`: wall_time 1, step 2, file_version 3, summary 5, session_log 7):
+//! the first one carries
 //! `file_version = "brain.Event:2"`; every metric event is one `Event` with `wall_time` (Unix
 //! seconds), `step` (the run's update count) and a `Summary` holding one value `tag` = the metric
 //! key (`eval/success_rate`, …), `simple_value` = the value as f32 (NaN stays NaN).
 //! [`EventWriter::session_start`] writes a `SessionLog` START at a step: TensorBoard then drops
-//! the events at and after that step that earlier files hold (what a resumed run measures anew).
+//! the events at and after that step that earlier files hold (what a resumed run measures anew;
+//! [`TensorBoardSink::create`] puts it just after the checkpoint's step).
 //!
 //! Records are flushed after every [`MetricSink::record`], so a reader sees whole records.
 
@@ -39,7 +42,7 @@ pub mod proto {
         pub wall_time: f64,
         #[prost(int64, tag = "2")]
         pub step: i64,
-        #[prost(oneof = "What", tags = "3, 5, 6")]
+        #[prost(oneof = "What", tags = "3, 5, 7")]
         pub what: Option<What>,
     }
 
@@ -50,7 +53,7 @@ pub mod proto {
         FileVersion(String),
         #[prost(message, tag = "5")]
         Summary(Summary),
-        #[prost(message, tag = "6")]
+        #[prost(message, tag = "7")]
         SessionLog(SessionLog),
     }
 
@@ -61,13 +64,14 @@ pub mod proto {
         pub value: Vec<Value>,
     }
 
-    /// `tensorflow.Summary.Value` (scalars only).
+    /// `tensorflow.Summary.Value` (scalars only). `simple_value` is a member of a oneof there,
+    /// so it must be written even when it is 0 (hence optional: present means set).
     #[derive(Clone, PartialEq, prost::Message)]
     pub struct Value {
         #[prost(string, tag = "1")]
         pub tag: String,
-        #[prost(float, tag = "2")]
-        pub simple_value: f32,
+        #[prost(float, optional, tag = "2")]
+        pub simple_value: Option<f32>,
     }
 
     /// `tensorflow.SessionLog`; status 1 = START.
@@ -271,7 +275,7 @@ impl EventWriter {
             what: Some(proto::What::Summary(proto::Summary {
                 value: vec![proto::Value {
                     tag: tag.to_string(),
-                    simple_value: value as f32,
+                    simple_value: Some(value as f32),
                 }],
             })),
         })
@@ -304,11 +308,14 @@ pub struct TensorBoardSink {
 }
 
 impl TensorBoardSink {
-    /// A new event file in `dir`; with `resumed_at`, starts it with a SessionLog START there.
+    /// A new event file in `dir`; with `resumed_at` (the step of the checkpoint a run resumes
+    /// from), starts it with a SessionLog START at the step after it, so TensorBoard drops the
+    /// earlier files' events measured after the checkpoint and keeps those up to it (a
+    /// checkpoint at step N is written after step N's events).
     pub fn create(dir: &Path, resumed_at: Option<u64>) -> Result<TensorBoardSink> {
         let mut writer = EventWriter::create(dir)?;
         if let Some(step) = resumed_at {
-            writer.session_start(step, unix_now())?;
+            writer.session_start(step.saturating_add(1), unix_now())?;
             writer.flush()?;
         }
         Ok(TensorBoardSink { writer })
@@ -367,6 +374,13 @@ mod tests {
                 step: 40,
                 time: 2.0,
             },
+            // 0 is written too: TensorBoard ignores a Value without simple_value.
+            MetricEvent {
+                key: "eval/phi_mae".into(),
+                value: 0.0,
+                step: 40,
+                time: 2.0,
+            },
         ];
         sink.record(&events).unwrap();
         let files = event_files(dir.path());
@@ -374,7 +388,7 @@ mod tests {
         let name = files[0].file_name().unwrap().to_str().unwrap().to_string();
         assert!(name.starts_with(FILE_PREFIX), "{name}");
         let decoded = read_events(&files[0]).unwrap();
-        assert_eq!(decoded.len(), 4);
+        assert_eq!(decoded.len(), 5);
         assert_eq!(
             decoded[0].what,
             Some(proto::What::FileVersion(FILE_VERSION.into()))
@@ -383,17 +397,20 @@ mod tests {
             &decoded[1].what,
             Some(proto::What::SessionLog(s)) if s.status == proto::SESSION_START
         ));
-        assert_eq!(decoded[1].step, 20);
+        assert_eq!(decoded[1].step, 21);
         let scalar = |e: &proto::Event| match &e.what {
-            Some(proto::What::Summary(s)) if s.value.len() == 1 => {
-                (s.value[0].tag.clone(), s.value[0].simple_value, e.step)
-            }
+            Some(proto::What::Summary(s)) if s.value.len() == 1 => (
+                s.value[0].tag.clone(),
+                s.value[0].simple_value.expect("always written"),
+                e.step,
+            ),
             other => panic!("not a scalar: {other:?}"),
         };
         assert_eq!(scalar(&decoded[2]), ("train/bc_loss".into(), 0.25, 30));
         let (tag, v, step) = scalar(&decoded[3]);
         assert_eq!((tag.as_str(), step), ("eval/success_rate", 40));
         assert!(v.is_nan());
+        assert_eq!(scalar(&decoded[4]), ("eval/phi_mae".into(), 0.0, 40));
         assert!(decoded.iter().all(|e| e.wall_time > 1.0e9));
         // A flipped byte or a cut file is an error naming the place.
         let mut bytes = std::fs::read(&files[0]).unwrap();
