@@ -5,6 +5,7 @@
 //! call (the gRPC code and message are printed) or the watched run failed or was stopped, 2 for
 //! usage errors and when the server cannot be reached.
 
+mod actor;
 mod sim_bench;
 
 use std::collections::HashMap;
@@ -63,6 +64,9 @@ enum Command {
     /// Simulator servers (`gyro-server sim`).
     #[command(subcommand)]
     Sim(SimCommand),
+    /// A remote actor: steps envs on the --sim server with the run's actions (Act) and streams
+    /// the transitions into the run's replay (PushTransitions; the run needs actors=remote).
+    Actor(actor::ActorArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -227,7 +231,7 @@ fn run_json(r: &pb::Run) -> Value {
         .iter()
         .map(|(k, v)| (k.clone(), Value::String(v.clone())))
         .collect();
-    json!({
+    let mut v = json!({
         "id": r.id,
         "spec": {
             "algo": spec.algo,
@@ -247,7 +251,28 @@ fn run_json(r: &pb::Run) -> Value {
         "resumes": r.resumes,
         "stop_requested": r.stop_requested,
         "final_success_rate": r.final_success_rate.map(number),
-    })
+    });
+    if let Some(a) = &r.actors {
+        v["actors"] = json!({
+            "mode": a.mode,
+            "act_requests": a.act_requests,
+            "act_rows": a.act_rows,
+            "transitions_accepted": a.transitions_accepted,
+            "transitions_rejected": a.transitions_rejected,
+            "open_streams": a.open_streams,
+            "last_push_unix_ms": a.last_push_unix_ms,
+        });
+    }
+    if !r.sims.is_empty() {
+        v["sims"] = json!({
+            "servers": r.sims.iter().map(|s| json!({
+                "url": s.url, "state": s.state, "failures": s.failures, "shards": s.shards,
+            })).collect::<Vec<_>>(),
+            "up": r.sims.iter().filter(|s| s.state == "connected").count(),
+            "waiting": r.sims_waiting,
+        });
+    }
+    v
 }
 
 fn event_json(e: &pb::MetricEvent) -> Value {
@@ -297,6 +322,26 @@ fn print_run(r: &pb::Run, json: bool) {
     }
     if r.stop_requested {
         println!("  stopping:  requested");
+    }
+    if let Some(a) = &r.actors {
+        println!(
+            "  actors:    {} · {} Act calls ({} rows) · {} transitions pushed, {} rejected, {} streams open",
+            a.mode,
+            a.act_requests,
+            a.act_rows,
+            a.transitions_accepted,
+            a.transitions_rejected,
+            a.open_streams
+        );
+    }
+    for s in &r.sims {
+        println!(
+            "  sim:       {} {} (shards {:?}, {} failures)",
+            s.url, s.state, s.shards, s.failures
+        );
+    }
+    if r.sims_waiting {
+        println!("  sim:       waiting for a healthy sim server");
     }
     if !r.error.is_empty() {
         println!("  error:     {}", r.error);
@@ -452,6 +497,10 @@ async fn execute(cli: &Cli) -> Result<(), Failure> {
         Command::Runs(cmd) => cmd,
         Command::Sim(SimCommand::Bench(args)) => {
             return Ok(sim_bench::run(&cli.sim, args, json).await?)
+        }
+        Command::Actor(args) => {
+            let mut client = Client::connect(&cli.learner, cli.token.as_deref()).await?;
+            return actor::run(&mut client, &cli.sim, args, json).await;
         }
     };
     if let RunsCommand::Watch(w) = cmd {

@@ -25,12 +25,15 @@
 //! [`RemoteEnvOptions::backoff_initial`] to [`RemoteEnvOptions::backoff_max`]) at later calls and
 //! become re-home targets again; shards are not moved back. If no server is healthy, a call keeps
 //! retrying until [`RemoteEnvOptions::max_wait`] has passed and then fails with an error saying so.
-//! [`RemoteEnv::status`] reports which servers are up and where every shard lives.
+//! [`RemoteEnv::status`] reports which servers are up and where every shard lives; a handle from
+//! [`RemoteEnv::observe`] receives that status at every change (a server lost or reconnected, a
+//! shard placed, a wait for a healthy server begun), so others can show it while the env is busy.
 //!
 //! The synchronous [`EnvSource`] methods drive the gRPC calls on a current-thread tokio runtime
 //! the struct owns, so a `RemoteEnv` must not be used from inside an async context.
 
 use std::fmt;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use gyro_learner::env::EnvSource;
@@ -95,11 +98,27 @@ struct Shard {
     home: Option<(usize, u64)>,
 }
 
+/// How a server in a [`RemoteEnvStatus`] stands.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SimState {
+    /// Connected; its shards step there.
+    Connected,
+    /// Lost recently; reconnection is retried with a growing backoff (below the maximum).
+    Reconnecting,
+    /// Away for a while: retried only every `backoff_max` (or never reached yet after that long).
+    Down,
+}
+
+/// A status handle [`RemoteEnv::observe`] keeps up to date.
+pub type StatusHandle = Arc<Mutex<Option<RemoteEnvStatus>>>;
+
 /// One server in a [`RemoteEnvStatus`].
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct ServerStatus {
     pub url: String,
     pub up: bool,
+    pub state: SimState,
     /// Consecutive failed attempts (0 while up).
     pub failures: u32,
     /// Shards this server holds.
@@ -114,6 +133,8 @@ pub struct RemoteEnvStatus {
     pub shard_ranges: Vec<(usize, usize)>,
     /// Times shards were re-homed after a failure, over all shards.
     pub rehomes: u64,
+    /// A call is waiting for a healthy server (none is up); it fails after `max_wait`.
+    pub waiting: bool,
 }
 
 impl fmt::Display for RemoteEnvStatus {
@@ -176,6 +197,8 @@ pub struct RemoteEnv {
     n: usize,
     buffers: StepBuffers,
     options: RemoteEnvOptions,
+    waiting: bool,
+    observer: Option<StatusHandle>,
 }
 
 impl RemoteEnv {
@@ -249,6 +272,8 @@ impl RemoteEnv {
                 first: vec![0; n],
             },
             options,
+            waiting: false,
+            observer: None,
         };
         env.reconnect_due();
         // Place every shard: on its own server when that is up, else on any healthy one.
@@ -271,6 +296,13 @@ impl RemoteEnv {
                 .map(|(i, s)| ServerStatus {
                     url: s.url.clone(),
                     up: s.is_up(),
+                    state: if s.is_up() {
+                        SimState::Connected
+                    } else if s.backoff < self.options.backoff_max {
+                        SimState::Reconnecting
+                    } else {
+                        SimState::Down
+                    },
                     failures: s.failures,
                     shards: (0..self.shards.len())
                         .filter(|&j| matches!(self.shards[j].home, Some((h, _)) if h == i))
@@ -283,6 +315,24 @@ impl RemoteEnv {
                 .map(|s| (s.start, s.start + s.len))
                 .collect(),
             rehomes: self.shards.iter().map(|s| s.rehomes).sum(),
+            waiting: self.waiting,
+        }
+    }
+
+    /// Keeps `handle` up to date with [`RemoteEnv::status`] from now on (written at once and at
+    /// every change).
+    pub fn observe(&mut self, handle: StatusHandle) {
+        self.observer = Some(handle);
+        self.publish();
+    }
+
+    fn publish(&self) {
+        if let Some(h) = &self.observer {
+            let status = self.status();
+            let mut slot = h.lock().unwrap_or_else(|e| e.into_inner());
+            if slot.as_ref() != Some(&status) {
+                *slot = Some(status);
+            }
         }
     }
 
@@ -303,6 +353,7 @@ impl RemoteEnv {
                 shard.home = None;
             }
         }
+        self.publish();
     }
 
     /// Tries to reconnect every down server whose backoff has elapsed.
@@ -359,6 +410,7 @@ impl RemoteEnv {
                 }
             }
         }
+        self.publish();
     }
 
     /// Creates a batch for shard `j` on a healthy server (`preferred` first, else the one holding
@@ -388,7 +440,13 @@ impl RemoteEnv {
                         .min_by_key(|&i| load(i))
                 });
             let Some(i) = target else {
+                if !self.waiting {
+                    self.waiting = true;
+                    self.publish();
+                }
                 if Instant::now() >= deadline {
+                    self.waiting = false;
+                    self.publish();
                     return Err(invalid(format!(
                         "remote environment: no healthy sim server for shard {j} after waiting {:?} ({})",
                         self.options.max_wait,
@@ -442,6 +500,8 @@ impl RemoteEnv {
                         self.write(j, &out)?;
                     }
                     self.shards[j].home = Some((i, id));
+                    self.waiting = false;
+                    self.publish();
                     return Ok(());
                 }
                 Err(status) => match classify(&status) {

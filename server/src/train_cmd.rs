@@ -1,6 +1,9 @@
 //! `train`: one training run on this machine, written to a run directory.
 //!
-//! `DIR/metrics.jsonl` (one event per line: key, value, step, time), `DIR/checkpoints/step-N/`,
+//! `DIR/metrics.jsonl` (one event per line: key, value, step, time), the same events as a
+//! TensorBoard event file `DIR/events.out.tfevents.<time>.<host>` (one new file per invocation;
+//! a resumed run's file starts with a SessionLog START at the checkpoint's step, so TensorBoard
+//! drops what the earlier files measured after it), `DIR/checkpoints/step-N/`,
 //! `DIR/run.json` (the algorithm and every setting, so `eval --checkpoint DIR` can rebuild it),
 //! `DIR/report.json` (the `eval --json` schema), `DIR/report.md` (the spec §9 table) and plots
 //! (`learning_curve.svg`, `step_response.svg`).
@@ -19,7 +22,8 @@ use gyro_learner::algos::{
 use gyro_learner::datagen;
 use gyro_learner::env::LocalEnv;
 use gyro_learner::rng::seeded;
-use gyro_learner::train::{latest_checkpoint, JsonlSink, TrainConfig, Trainer};
+use gyro_learner::tensorboard::TensorBoardSink;
+use gyro_learner::train::{latest_checkpoint, JsonlSink, TeeSink, TrainConfig, Trainer};
 use gyro_learner::Dataset;
 use gyro_sim::Scenario;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -103,6 +107,10 @@ fn set_loop(cfg: &mut TrainConfig, key: &str, value: &str) -> anyhow::Result<boo
         "final_eval_trials" => cfg.final_eval_trials = n()? as usize,
         "checkpoint_every" => cfg.checkpoint_every = n()?,
         "log_every" => cfg.log_every = n()?,
+        "actors" => bail!(
+            "actors={value}: remote actors reach runs of the learner service (`gyro-server learner` \
+             or `up`); `train` steps its own environments"
+        ),
         _ => return Ok(false),
     }
     Ok(true)
@@ -244,6 +252,14 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     )?;
     let resume = latest_checkpoint(&args.out.join("checkpoints"));
     let mut sink = JsonlSink::create(&args.out.join("metrics.jsonl"))?;
+    let resumed_at = resume.as_deref().and_then(|c| {
+        c.file_name()?
+            .to_str()?
+            .strip_prefix("step-")?
+            .parse::<u64>()
+            .ok()
+    });
+    let mut tensorboard = TensorBoardSink::create(&args.out, resumed_at)?;
     let bar =
         ProgressBar::new(train.offline_steps + train.online_steps * train.updates_per_step as u64);
     bar.set_style(
@@ -281,12 +297,14 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         true
     };
     let report = {
+        let mut tee = TeeSink(&mut sink, &mut tensorboard);
         let mut trainer = Trainer {
             config: train.clone(),
             algo: algo.as_mut(),
-            sink: &mut sink,
+            sink: &mut tee,
             checkpoint_dir: Some(args.out.join("checkpoints")),
             progress: &mut progress,
+            actors: None,
         };
         let env_ref: Option<&mut dyn gyro_learner::env::EnvSource> = env
             .as_mut()

@@ -6,12 +6,15 @@ use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Duration;
 
+use gyro_learner::actors::ActorMode;
+use gyro_learner::TransitionColumns;
 use gyro_proto::learner::v1 as pb;
 use gyro_proto::learner::v1::learner_server::Learner;
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::{Stream, StreamExt};
-use tonic::{Request, Response, Status};
+use tonic::{Request, Response, Status, Streaming};
 
+use super::actors::{check_batch, ActorStats, RunPort};
 use super::auth::Token;
 use super::manager::{ApiError, Manager, RunView, WatchItem};
 use super::spec::RunSpec;
@@ -19,6 +22,8 @@ use super::store::{Status as RunStatus, StoredEvent};
 
 /// How long StopRun waits for a running run to stop.
 pub const STOP_WAIT: Duration = Duration::from_secs(10);
+/// Rejection reasons a PushTransitionsResponse lists at most.
+const MAX_PUSH_ERRORS: usize = 16;
 
 #[derive(Clone)]
 pub struct LearnerService {
@@ -131,6 +136,41 @@ pub fn run_to_pb(v: &RunView) -> pb::Run {
         resumes: r.resumes,
         stop_requested: v.stop_requested,
         final_success_rate: r.final_success_rate,
+        actors: v.actors.as_ref().map(|a| pb::ActorStatus {
+            mode: a.mode.to_string(),
+            act_requests: a.act_requests,
+            act_rows: a.act_rows,
+            transitions_accepted: a.transitions_accepted,
+            transitions_rejected: a.transitions_rejected,
+            open_streams: a.open_streams,
+            last_push_unix_ms: a.last_push_unix_ms,
+        }),
+        sims: v
+            .sims
+            .iter()
+            .flat_map(|s| &s.servers)
+            .map(|s| pb::SimServer {
+                url: s.url.clone(),
+                state: serde_json::to_value(s.state)
+                    .ok()
+                    .and_then(|v| v.as_str().map(str::to_string))
+                    .unwrap_or_default(),
+                failures: s.failures,
+                shards: s.shards.iter().map(|&j| j as u32).collect(),
+            })
+            .collect(),
+        sims_waiting: v.sims.as_ref().is_some_and(|s| s.waiting),
+    }
+}
+
+fn columns_from_pb(b: pb::TransitionBatch) -> TransitionColumns {
+    TransitionColumns {
+        observations: b.observations,
+        actions: b.actions,
+        rewards: b.rewards,
+        next_observations: b.next_observations,
+        terminals: b.terminals,
+        truncations: b.truncations,
     }
 }
 
@@ -249,5 +289,128 @@ impl Learner for LearnerService {
                 .collect(),
             unchanged: p.unchanged,
         }))
+    }
+
+    async fn act(
+        &self,
+        request: Request<pb::ActRequest>,
+    ) -> Result<Response<pb::ActResponse>, Status> {
+        self.count();
+        let req = request.into_inner();
+        let port = self.port(&req.run_id).await?;
+        let acted = port
+            .act(req.observations, req.explore)
+            .await
+            .map_err(|e| self.rejected(e))?;
+        Ok(Response::new(pb::ActResponse {
+            run_id: req.run_id,
+            actions: acted.actions,
+            policy_version: acted.version,
+        }))
+    }
+
+    async fn push_transitions(
+        &self,
+        request: Request<Streaming<pb::TransitionBatch>>,
+    ) -> Result<Response<pb::PushTransitionsResponse>, Status> {
+        self.count();
+        self.authorize(&request)?;
+        let mut stream = request.into_inner();
+        let mut out = pb::PushTransitionsResponse::default();
+        let mut run: Option<(String, RunPort, OpenStream)> = None;
+        let mut index = 0u64;
+        while let Some(batch) = stream.message().await? {
+            let port = match &run {
+                Some((id, port, _)) if batch.run_id.is_empty() || batch.run_id == *id => {
+                    port.clone()
+                }
+                Some((id, _, _)) => {
+                    return Err(self.rejected(ApiError::Invalid(format!(
+                    "batch {index} names run `{}` but this stream feeds {id}; one run per stream",
+                    batch.run_id
+                ))))
+                }
+                None => {
+                    let id = batch.run_id.clone();
+                    if id.is_empty() {
+                        return Err(self.rejected(ApiError::Invalid(
+                            "the stream's first batch must name its run (run_id)".into(),
+                        )));
+                    }
+                    let port = self.port(&id).await?;
+                    if port.mode != ActorMode::Remote {
+                        return Err(self.rejected(ApiError::Conflict(format!(
+                            "run {id} steps its own environments and takes no transitions (start \
+                             it with the setting actors=remote)"
+                        ))));
+                    }
+                    let open = OpenStream::new(port.stats.clone());
+                    run = Some((id, port.clone(), open));
+                    port
+                }
+            };
+            let n = batch.rewards.len() as u64;
+            let taken = match check_batch(columns_from_pb(batch)) {
+                Ok(columns) => port
+                    .push(columns)
+                    .await
+                    .map_err(|e| e.message().to_string()),
+                Err(why) => Err(why),
+            };
+            match taken {
+                Ok(()) => {
+                    out.accepted += n;
+                    out.accepted_batches += 1;
+                }
+                Err(why) => {
+                    port.stats.rejected.fetch_add(n, Ordering::Relaxed);
+                    out.rejected += n;
+                    out.rejected_batches += 1;
+                    if out.errors.len() < MAX_PUSH_ERRORS {
+                        out.errors.push(format!("batch {index}: {why}"));
+                    }
+                }
+            }
+            index += 1;
+        }
+        Ok(Response::new(out))
+    }
+}
+
+/// Counts an open PushTransitions stream in its run's stats for as long as it lives.
+struct OpenStream(Arc<ActorStats>);
+
+impl OpenStream {
+    fn new(stats: Arc<ActorStats>) -> OpenStream {
+        stats.open_streams.fetch_add(1, Ordering::Relaxed);
+        OpenStream(stats)
+    }
+}
+
+impl Drop for OpenStream {
+    fn drop(&mut self) {
+        self.0.open_streams.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+impl LearnerService {
+    /// Counts a refused request and turns its error into a status.
+    fn rejected(&self, e: ApiError) -> Status {
+        if !matches!(e, ApiError::Internal(_)) {
+            self.manager
+                .counters
+                .rejected_requests
+                .fetch_add(1, Ordering::Relaxed);
+        }
+        status(e)
+    }
+
+    /// The running run's channel: from memory when it runs, else the store says why not.
+    async fn port(&self, id: &str) -> Result<RunPort, Status> {
+        if let Some(p) = self.manager.active_port(id) {
+            return Ok(p);
+        }
+        let id = id.to_string();
+        self.blocking(move |m| m.port(&id)).await
     }
 }

@@ -10,12 +10,17 @@
 //! | `POST /api/runs` | body: a run spec (JSON) → 201 and the RUN |
 //! | `GET /api/runs/{id}` | the RUN |
 //! | `POST /api/runs/{id}/stop` | stops it (waits up to 10 s) → the RUN |
+//! | `POST /api/runs/{id}/act` | Act: body `{"observations":[N×9 numbers],"explore":false}` → `{"run_id","actions":[N×2],"policy_version"}` (no token needed) |
+//! | `POST /api/runs/{id}/transitions` | one PushTransitions batch: body `{"observations","actions","rewards","next_observations","terminals","truncations"}` (flags as 0/1 numbers) → `{"accepted","rejected","accepted_batches","rejected_batches","errors"}` |
 //! | `GET /api/runs/{id}/metrics?key=K[,K…]&after=SEQ&limit=N` | `{"run":ID,"events":[EVENT…]}` |
 //! | `GET /api/runs/{id}/events?after=SEQ&key=K[,K…]` | SSE: `run` events (the RUN, first, on every status change and last), `metric` events (an EVENT, SSE id = its sequence number; `Last-Event-ID` resumes after it), then `end` once the run is finished, failed or stopped |
 //!
 //! RUN = `{"id","spec":{"algo","dataset","offline_steps","online_steps","seed","settings"},
 //! "status","created_unix_ms","updated_unix_ms","error","step","total_steps","last_seq",
-//! "resumes","stop_requested","final_success_rate"}`; EVENT = `{"seq","key","value","step","time"}`
+//! "resumes","stop_requested","final_success_rate"}` plus, while it runs, `"actors":{"mode",
+//! "act_requests","act_rows","transitions_accepted","transitions_rejected","open_streams",
+//! "last_push_unix_ms"}` and, on sim servers, `"sims":{"servers":[{"url","state","failures",
+//! "shards"}],"up","waiting","rehomes"}` (`state`: connected, reconnecting, down); EVENT = `{"seq","key","value","step","time"}`
 //! (`value` null when not a number).
 //!
 //! Errors are JSON `{"error": MESSAGE, "code": CODE}`: 400 `invalid_argument` (malformed JSON, an
@@ -189,6 +194,8 @@ pub fn router(manager: Arc<Manager>, token: Token) -> Router {
         .route("/api/runs", get(list_runs).post(start_run))
         .route("/api/runs/{id}", get(get_run))
         .route("/api/runs/{id}/stop", post(stop_run))
+        .route("/api/runs/{id}/act", post(act))
+        .route("/api/runs/{id}/transitions", post(push_transitions))
         .route("/api/runs/{id}/metrics", get(metrics))
         .route("/api/runs/{id}/events", get(events))
         .fallback(|| async { HttpError::new(StatusCode::NOT_FOUND, "not_found", "no such route") })
@@ -300,6 +307,104 @@ async fn stop_run(
         state.manager.wait_settled(&id, STOP_WAIT).await?
     };
     Ok(Json(run).into_response())
+}
+
+/// The body as JSON of type `T`, or a 400 that says why.
+fn json_body<T: serde::de::DeserializeOwned>(
+    body: Result<Bytes, BytesRejection>,
+) -> Result<T, HttpError> {
+    let body = body.map_err(body_rejection)?;
+    serde_json::from_slice(&body).map_err(|e| HttpError::invalid(format!("bad JSON body: {e}")))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ActBody {
+    observations: Vec<f32>,
+    #[serde(default)]
+    explore: bool,
+}
+
+async fn act(
+    State(state): State<AppState>,
+    id: Result<Path<String>, PathRejection>,
+    body: Result<Bytes, BytesRejection>,
+) -> Result<Response, HttpError> {
+    let Path(id) = id.map_err(path_rejection)?;
+    let body: ActBody = json_body(body)?;
+    let port = match state.manager.active_port(&id) {
+        Some(p) => p,
+        None => {
+            let run = id.clone();
+            blocking(&state, move |m| m.port(&run)).await?
+        }
+    };
+    let acted = port.act(body.observations, body.explore).await?;
+    Ok(Json(json!({
+        "run_id": id,
+        "actions": acted.actions,
+        "policy_version": acted.version,
+    }))
+    .into_response())
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TransitionsBody {
+    observations: Vec<f32>,
+    actions: Vec<f32>,
+    rewards: Vec<f32>,
+    next_observations: Vec<f32>,
+    terminals: Vec<u8>,
+    truncations: Vec<u8>,
+}
+
+async fn push_transitions(
+    State(state): State<AppState>,
+    _: Mutating,
+    id: Result<Path<String>, PathRejection>,
+    body: Result<Bytes, BytesRejection>,
+) -> Result<Response, HttpError> {
+    let Path(id) = id.map_err(path_rejection)?;
+    let b: TransitionsBody = json_body(body)?;
+    let run = id.clone();
+    let port = blocking(&state, move |m| m.port(&run)).await?;
+    if port.mode != gyro_learner::actors::ActorMode::Remote {
+        return Err(ApiError::Conflict(format!(
+            "run {id} steps its own environments and takes no transitions (start it with the \
+             setting actors=remote)"
+        ))
+        .into());
+    }
+    let n = b.rewards.len() as u64;
+    let columns = gyro_learner::TransitionColumns {
+        observations: b.observations,
+        actions: b.actions,
+        rewards: b.rewards,
+        next_observations: b.next_observations,
+        terminals: b.terminals,
+        truncations: b.truncations,
+    };
+    let taken = match super::actors::check_batch(columns) {
+        Ok(c) => port.push(c).await.map_err(|e| e.message().to_string()),
+        Err(why) => Err(why),
+    };
+    let ok = taken.is_ok();
+    let (accepted, rejected, errors) = match taken {
+        Ok(()) => (n, 0, vec![]),
+        Err(why) => {
+            port.stats.rejected.fetch_add(n, Ordering::Relaxed);
+            (0, n, vec![format!("batch 0: {why}")])
+        }
+    };
+    Ok(Json(json!({
+        "accepted": accepted,
+        "rejected": rejected,
+        "accepted_batches": u64::from(ok),
+        "rejected_batches": u64::from(!ok),
+        "errors": errors,
+    }))
+    .into_response())
 }
 
 #[derive(Deserialize)]

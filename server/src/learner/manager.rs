@@ -9,7 +9,19 @@
 //!
 //! A run thread drives the learner's synchronous [`Trainer`] with the in-process simulator
 //! ([`LocalEnv`]), or with remote simulator servers ([`RemoteEnv`]) when the server was started
-//! with `--sim URL…`. Its [`MetricSink`] writes events to the store and publishes them.
+//! with `--sim URL…`, or with no environment at all when its spec says `actors=remote` (its
+//! online experience then comes from remote actors; see [`super::actors`]). Its [`MetricSink`]
+//! writes events to the store, `metrics.jsonl` and a TensorBoard event file, and publishes them.
+//!
+//! Live state of a running run, beside the stored row: its [`RunPort`] (the channel to its
+//! thread for Act and PushTransitions, with the actors' counters) and, with sim servers, a status
+//! handle its [`RemoteEnv`] keeps up to date (which servers it uses and which are up). Both are
+//! in the run's `Active` entry and shown in its [`RunView`] while it runs.
+//!
+//! TensorBoard: `runs/ID/events.out.tfevents.<time>.<host>`. Whenever a run (re)starts, its
+//! event files are replaced by one new file holding every stored event (wall time = the run's
+//! creation + the event's training time), so after a resume it shows exactly what the store
+//! keeps; live events are appended with their real wall time.
 //!
 //! Stopping: StopRun (or server shutdown) sets a flag. The trainer's progress callback (called
 //! after every update and environment step, and by the dataset generator after every round of
@@ -28,17 +40,20 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
+use gyro_learner::actors::{ActorHub, ActorMode};
 use gyro_learner::algo::AlgoPolicy;
 use gyro_learner::env::{EnvSource, LocalEnv};
 use gyro_learner::rng::seeded;
+use gyro_learner::tensorboard::{event_files, EventWriter};
 use gyro_learner::train::{latest_checkpoint, MetricEvent, MetricSink, Trainer};
 use gyro_learner::{datagen, Dataset, LearnerError};
 use serde::Serialize;
 use tokio::sync::{broadcast, mpsc, watch};
 
+use super::actors::{ActorView, ChannelHub, RunPort};
 use super::spec::{self, DataChoice, RunSpec};
 use super::store::{RunRow, Status, Store, StoredEvent};
-use crate::remote_env::RemoteEnv;
+use crate::remote_env::{RemoteEnv, SimState, StatusHandle};
 use crate::train_cmd::{build_algorithm, RunFile};
 
 /// Capacity of the broadcast channel of metric events and status changes.
@@ -95,6 +110,44 @@ pub struct RunView {
     #[serde(flatten)]
     pub row: RunRow,
     pub stop_requested: bool,
+    /// While running: its remote actors.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub actors: Option<ActorView>,
+    /// While running on sim servers: which ones, and how each stands.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sims: Option<SimsView>,
+}
+
+/// One sim server of a running run.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct SimView {
+    pub url: String,
+    pub state: SimState,
+    pub failures: u32,
+    pub shards: Vec<usize>,
+}
+
+/// The sim servers of a running run.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct SimsView {
+    pub servers: Vec<SimView>,
+    /// Servers connected now.
+    pub up: usize,
+    /// No server is healthy and the run waits for one.
+    pub waiting: bool,
+    /// Shards moved to another server after a failure, so far.
+    pub rehomes: u64,
+}
+
+impl RunView {
+    fn bare(row: RunRow) -> RunView {
+        RunView {
+            row,
+            stop_requested: false,
+            actors: None,
+            sims: None,
+        }
+    }
 }
 
 /// What the broadcast channel carries.
@@ -140,6 +193,31 @@ pub struct ManagerConfig {
 struct Active {
     cancel: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
+    /// Act and PushTransitions go through here to the run's thread.
+    port: RunPort,
+    /// Written by the run's [`RemoteEnv`] (None until it connects; never with in-process envs).
+    sims: StatusHandle,
+}
+
+impl Active {
+    fn sims_view(&self) -> Option<SimsView> {
+        let status = lock(&self.sims).clone()?;
+        Some(SimsView {
+            up: status.servers.iter().filter(|s| s.up).count(),
+            servers: status
+                .servers
+                .into_iter()
+                .map(|s| SimView {
+                    url: s.url,
+                    state: s.state,
+                    failures: s.failures,
+                    shards: s.shards,
+                })
+                .collect(),
+            waiting: status.waiting,
+            rehomes: status.rehomes,
+        })
+    }
 }
 
 #[derive(Default)]
@@ -259,11 +337,18 @@ impl Manager {
     }
 
     fn view(&self, row: RunRow) -> RunView {
-        let requested =
-            !row.status.is_terminal() && lock(&self.state).stop_requested.contains(&row.id);
+        let st = lock(&self.state);
+        Self::view_in(&st, row)
+    }
+
+    /// The row with the live state `st` holds about it.
+    fn view_in(st: &State, row: RunRow) -> RunView {
+        let live = st.active.get(&row.id).filter(|_| !row.status.is_terminal());
         RunView {
+            stop_requested: !row.status.is_terminal() && st.stop_requested.contains(&row.id),
+            actors: live.map(|a| a.port.view()),
+            sims: live.and_then(Active::sims_view),
             row,
-            stop_requested: requested,
         }
     }
 
@@ -297,10 +382,7 @@ impl Manager {
         let st = lock(&self.state);
         Ok(rows
             .into_iter()
-            .map(|row| RunView {
-                stop_requested: !row.status.is_terminal() && st.stop_requested.contains(&row.id),
-                row,
-            })
+            .map(|row| Self::view_in(&st, row))
             .collect())
     }
 
@@ -521,6 +603,29 @@ impl Manager {
         }
     }
 
+    /// The channel to a running run's thread, without touching the store (Act and
+    /// PushTransitions call it for every request); `None` when the run is not running here.
+    pub fn active_port(&self, id: &str) -> Option<RunPort> {
+        lock(&self.state).active.get(id).map(|a| a.port.clone())
+    }
+
+    /// The channel to a running run's thread, or why there is none: an unknown or malformed id,
+    /// or a run that is not running. Blocking (reads the store when the run is not running).
+    pub fn port(&self, id: &str) -> Result<RunPort, ApiError> {
+        if let Some(p) = self.active_port(id) {
+            return Ok(p);
+        }
+        let row = self.row(id)?;
+        match self.active_port(id) {
+            Some(p) => Ok(p),
+            None => Err(ApiError::Conflict(format!(
+                "run {id} is {}; only a running run acts and takes transitions (GetPolicy serves \
+                 its latest checkpoint)",
+                row.status.as_str()
+            ))),
+        }
+    }
+
     /// The latest checkpoint's algorithm files (GetPolicy). Blocking (reads files).
     pub fn policy(&self, id: &str, if_newer_than: u64) -> Result<PolicyFiles, ApiError> {
         let row = self.row(id)?;
@@ -583,22 +688,32 @@ impl Manager {
                     continue;
                 }
             };
-            let _ = self.bus.send(Notice::Run(Box::new(RunView {
-                row,
-                stop_requested: false,
-            })));
+            let mode = row
+                .spec
+                .settings
+                .get(spec::ACTORS)
+                .map(|m| ActorMode::parse(m).unwrap_or_default())
+                .unwrap_or_default();
+            let seed = row.spec.seed.unwrap_or(0);
+            let _ = self.bus.send(Notice::Run(Box::new(RunView::bare(row))));
             let cancel = Arc::new(AtomicBool::new(false));
-            let (run, flag, mgr) = (id.clone(), cancel.clone(), me.clone());
-            let spawned = std::thread::Builder::new()
-                .name(id.clone())
-                .spawn(move || mgr.run_thread(run, flag));
+            let sims = StatusHandle::default();
+            let (run, flag, mgr, handle) = (id.clone(), cancel.clone(), me.clone(), sims.clone());
+            let spawned = RunPort::new(mode, seed).and_then(|(port, hub)| {
+                let thread = std::thread::Builder::new()
+                    .name(id.clone())
+                    .spawn(move || mgr.run_thread(run, flag, hub, handle))?;
+                Ok((port, thread))
+            });
             match spawned {
-                Ok(handle) => {
+                Ok((port, handle)) => {
                     st.active.insert(
                         id,
                         Active {
                             cancel,
                             thread: Some(handle),
+                            port,
+                            sims,
                         },
                     );
                 }
@@ -609,19 +724,25 @@ impl Manager {
                         Status::Failed,
                         Some(&format!("cannot start: {e}")),
                     ) {
-                        let _ = self.bus.send(Notice::Run(Box::new(RunView {
-                            row,
-                            stop_requested: false,
-                        })));
+                        let _ = self.bus.send(Notice::Run(Box::new(RunView::bare(row))));
                     }
                 }
             }
         }
     }
 
-    fn run_thread(self: Arc<Self>, id: String, cancel: Arc<AtomicBool>) {
-        let result =
-            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.execute(&id, &cancel)));
+    fn run_thread(
+        self: Arc<Self>,
+        id: String,
+        cancel: Arc<AtomicBool>,
+        mut hub: ChannelHub,
+        sims: StatusHandle,
+    ) {
+        let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            self.execute(&id, &cancel, &mut hub, &sims)
+        }));
+        // Queued Act requests and pushes get "the run ended" from here on.
+        drop(hub);
         let outcome = match result {
             Ok(Ok(rate)) => Some((Status::Finished, None, Some(rate))),
             Ok(Err(_)) if cancel.load(Ordering::SeqCst) => Some((Status::Stopped, None, None)),
@@ -677,7 +798,13 @@ impl Manager {
 
     /// Prepares and trains one run (resuming from its latest checkpoint if it has one) and writes
     /// its reports; returns the final success rate.
-    fn execute(&self, id: &str, cancel: &AtomicBool) -> anyhow::Result<f64> {
+    fn execute(
+        &self,
+        id: &str,
+        cancel: &AtomicBool,
+        hub: &mut dyn ActorHub,
+        sims: &StatusHandle,
+    ) -> anyhow::Result<f64> {
         let row = self.store.get(id)?.context("the run is not in the store")?;
         let plan = spec::plan(&row.spec, &self.config.data_dir).map_err(anyhow::Error::msg)?;
         let dir = self.run_dir(id);
@@ -691,6 +818,7 @@ impl Manager {
             tracing::info!(run = id, step = resume_step, dropped, checkpoint = %r.display(), "resuming");
         }
         self.rewrite_jsonl(id, &dir.join("metrics.jsonl"))?;
+        let tensorboard = self.rewrite_tensorboard(&row, &dir)?;
         // Tells the trainer (or the dataset generator) to stop when the run must.
         let check = || !(cancel.load(Ordering::SeqCst) || self.is_shutting_down());
         let mut train = plan.train.clone();
@@ -716,23 +844,22 @@ impl Manager {
             dir.join("run.json"),
             serde_json::to_string_pretty(&run_file)?,
         )?;
-        let mut env: Option<Box<dyn EnvSource>> = if train.online_steps == 0 {
-            None
-        } else if self.config.sim.is_empty() {
-            Some(Box::new(LocalEnv::new(
-                train.env.clone(),
-                train.num_envs,
-                seed,
-                1,
-            )?))
-        } else {
-            Some(Box::new(RemoteEnv::connect(
-                &self.config.sim,
-                train.env.clone(),
-                train.num_envs,
-                seed,
-            )?))
-        };
+        let mut env: Option<Box<dyn EnvSource>> =
+            if train.online_steps == 0 || train.actors == ActorMode::Remote {
+                None
+            } else if self.config.sim.is_empty() {
+                Some(Box::new(LocalEnv::new(
+                    train.env.clone(),
+                    train.num_envs,
+                    seed,
+                    1,
+                )?))
+            } else {
+                let mut remote =
+                    RemoteEnv::connect(&self.config.sim, train.env.clone(), train.num_envs, seed)?;
+                remote.observe(sims.clone());
+                Some(Box::new(remote))
+            };
         let mut sink = RunSink {
             manager: self,
             id: Arc::from(id),
@@ -743,6 +870,7 @@ impl Manager {
                     .append(true)
                     .open(dir.join("metrics.jsonl"))?,
             ),
+            tensorboard,
         };
         let mut progress = |_: u64, _: u64| check();
         let report = Trainer {
@@ -751,6 +879,7 @@ impl Manager {
             sink: &mut sink,
             checkpoint_dir: Some(checkpoints),
             progress: &mut progress,
+            actors: Some(hub),
         }
         .run(
             dataset.as_ref(),
@@ -817,6 +946,34 @@ impl Manager {
         Ok(())
     }
 
+    /// Replaces the run's TensorBoard event files by one new file with every stored event.
+    fn rewrite_tensorboard(&self, row: &RunRow, dir: &Path) -> anyhow::Result<EventWriter> {
+        for old in event_files(dir) {
+            std::fs::remove_file(&old)
+                .with_context(|| format!("cannot replace {}", old.display()))?;
+        }
+        let mut writer = EventWriter::create(dir)?;
+        let created = row.created_unix_ms as f64 / 1000.0;
+        let mut after = 0;
+        loop {
+            let page = self.store.events(&row.id, after, &[], BACKLOG_PAGE)?;
+            for e in &page {
+                after = e.seq;
+                writer.scalar(
+                    &e.key,
+                    e.step,
+                    created + e.time,
+                    e.value.unwrap_or(f64::NAN),
+                )?;
+            }
+            if page.len() < BACKLOG_PAGE {
+                break;
+            }
+        }
+        writer.flush()?;
+        Ok(writer)
+    }
+
     /// Stops scheduling, makes every run end at its next metric report (they keep the status
     /// `running` and resume at the next start) and ends every watcher.
     pub fn begin_shutdown(&self) {
@@ -861,6 +1018,7 @@ struct RunSink<'a> {
     id: Arc<str>,
     cancel: &'a AtomicBool,
     jsonl: std::io::BufWriter<std::fs::File>,
+    tensorboard: EventWriter,
 }
 
 impl MetricSink for RunSink<'_> {
@@ -886,6 +1044,12 @@ impl MetricSink for RunSink<'_> {
             writeln!(self.jsonl, "{line}").map_err(io)?;
         }
         self.jsonl.flush().map_err(io)?;
+        let now = gyro_learner::tensorboard::unix_now();
+        for e in &stored {
+            self.tensorboard
+                .scalar(&e.key, e.step, now, e.value.unwrap_or(f64::NAN))?;
+        }
+        self.tensorboard.flush()?;
         self.manager
             .counters
             .metric_events

@@ -4,11 +4,13 @@
 //! - [`spec`]: a run's spec and its validation into a training plan;
 //! - [`store`]: SQLite (runs and metric events) under `--data DIR`;
 //! - [`manager`]: run threads, cancellation, the queue, watchers, resume after restart;
+//! - [`actors`]: the hand-off of Act and PushTransitions to a run's thread;
 //! - [`grpc`]: the gRPC service; [`http`]: the axum router; [`auth`]: the bearer token.
 //!
 //! [`serve`] runs both servers on bound listeners until a shutdown future completes;
 //! [`run`] is the `gyro-server learner` command around it, and `gyro-server up` reuses it.
 
+pub mod actors;
 pub mod auth;
 pub mod grpc;
 pub mod http;

@@ -7,6 +7,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use gyro_learner::actors::ActorMode;
 use gyro_learner::datagen::{self, DatasetSpec};
 use gyro_learner::train::TrainConfig;
 use serde::{Deserialize, Deserializer, Serialize};
@@ -15,6 +16,9 @@ use serde::{Deserialize, Deserializer, Serialize};
 pub const DEFAULT_OFFLINE_STEPS: u64 = 10_000;
 /// The setting that sizes a preset dataset (episodes of 110 steps).
 pub const DATASET_EPISODES: &str = "dataset_episodes";
+/// The setting that picks the online phase's experience: `local` (default) or `remote` (remote
+/// actors push it; see `gyro_learner::actors`).
+pub const ACTORS: &str = "actors";
 /// Spec fields that are not settings (TrainConfig fields set from the spec itself).
 const SPEC_FIELDS: [&str; 3] = ["offline_steps", "online_steps", "seed"];
 
@@ -161,6 +165,8 @@ pub fn plan(spec: &RunSpec, data_dir: &Path) -> Result<Plan, String> {
                 .parse()
                 .map_err(|_| format!("{k}: `{v}` is not a count"))?;
             episodes = Some(n);
+        } else if k == ACTORS {
+            train.actors = ActorMode::parse(v).map_err(|e| e.to_string())?;
         } else if !set_loop_key(&mut train, k, v)? {
             algo_settings.push((k.to_string(), v.to_string()));
         }
@@ -244,6 +250,13 @@ mod tests {
             other => panic!("{other:?}"),
         }
         assert_eq!(p.total_steps(), DEFAULT_OFFLINE_STEPS);
+        let remote = plan(
+            &spec(r#"{"algo":"bc","online_steps":3,"settings":{"actors":"remote"}}"#),
+            &tmp(),
+        )
+        .unwrap();
+        assert_eq!(remote.train.actors, ActorMode::Remote);
+        assert!(remote.algo_settings.is_empty());
     }
 
     #[test]
@@ -273,6 +286,14 @@ mod tests {
                 "neither a preset",
             ),
             (r#"{"algo":"bc"}"#, "nothing to do"),
+            (
+                r#"{"algo":"bc","online_steps":5,"settings":{"actors":"elsewhere"}}"#,
+                "neither `local`",
+            ),
+            (
+                r#"{"algo":"bc","dataset":"fl-noisy","offline_steps":5,"settings":{"actors":"remote"}}"#,
+                "online_steps > 0",
+            ),
             (
                 r#"{"algo":"bc","online_steps":5,"settings":{"dataset_episodes":"2"}}"#,
                 "preset",
