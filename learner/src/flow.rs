@@ -135,6 +135,25 @@ pub fn velocity(w: &MlpWeights, s: &Tensor, x: &Tensor, tau: &Tensor) -> Result<
     w.forward_cat(&[s, x, tau])
 }
 
+/// v(s, x, τ) with the record of the pass for a later parameter backward
+/// ([`MlpWeights::backward`]). Pass detached weights.
+pub fn velocity_taped(
+    w: &MlpWeights,
+    s: &Tensor,
+    x: &Tensor,
+    tau: &Tensor,
+) -> Result<(Tensor, crate::nn::Tape)> {
+    let b = x.dims().first().copied().unwrap_or(0);
+    ensure!(
+        s.rank() == 2 && x.rank() == 2 && s.dims()[0] == b && tau.dims() == [b, 1],
+        "velocity: s {:?}, x {:?} and τ {:?} must be [B, ·], [B, ·], [B, 1]",
+        s.dims(),
+        x.dims(),
+        tau.dims()
+    );
+    w.forward_taped(&crate::nn::concat_inputs(&[s, x, tau])?)
+}
+
 /// v(s, x, τ) and the vector–Jacobian product cᵀ·∂v/∂x (the lean adjoint's step, spec §2.4), by
 /// the hand-written reverse pass of [`MlpWeights::vjp`]: no weight gradient is computed. Pass
 /// detached weights.

@@ -23,7 +23,16 @@
 //! pays for the weight gradients (≈ 2F per row instead of ≈ F, spec §8). [`MlpWeights::vjp`] runs
 //! the reverse pass by hand — only `g·Wᵀ` products and elementwise derivatives — and is checked
 //! against candle's autograd and finite differences.
+//!
+//! # Why a hand-written parameter backward
+//! The adjoint-matching loss (spec §2.5) is evaluated at the rollout's own states, so the policy's
+//! forward values of the rollout are the loss's: [`MlpWeights::forward_taped`] keeps what the
+//! reverse pass needs, [`Tape::stack`] joins the K steps' records into one K·B-row record, and
+//! [`MlpWeights::backward`] returns every parameter gradient of ⟨cotangent, f(x)⟩ with one large
+//! matmul per layer (xᵀ·g for weights, a ones-row product for biases) and no autograd graph.
+//! [`Mlp::insert_grads`] files them under the network's variables for the optimizer.
 
+use candle_core::backprop::GradStore;
 use candle_core::{DType, Tensor, Var, D};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -322,6 +331,44 @@ impl Mlp {
     pub fn forward_cat(&self, inputs: &[&Tensor]) -> Result<Tensor> {
         self.weights().forward_cat(inputs)
     }
+
+    /// Files the gradients of [`MlpWeights::backward`] (computed on this network's weights) in
+    /// `grads` under this network's variables, adding to what is already there.
+    pub fn insert_grads(&self, grads: &mut GradStore, layer_grads: Vec<LayerGrads>) -> Result<()> {
+        ensure!(
+            layer_grads.len() == self.layers.len(),
+            "{} layer gradients for an MLP of {} layers",
+            layer_grads.len(),
+            self.layers.len()
+        );
+        let mut put = |var: &Var, g: Tensor| -> Result<()> {
+            ensure!(
+                g.dims() == var.dims(),
+                "gradient of shape {:?} for a parameter of shape {:?}",
+                g.dims(),
+                var.dims()
+            );
+            let g = match grads.remove(var.as_tensor()) {
+                Some(old) => (old.detach() + g).ctx("accumulating a gradient")?,
+                None => g,
+            };
+            grads.insert(var.as_tensor(), g);
+            Ok(())
+        };
+        for (l, g) in self.layers.iter().zip(layer_grads) {
+            put(&l.w, g.w)?;
+            put(&l.b, g.b)?;
+            match (&l.ln, g.ln) {
+                (Some((s, b)), Some((gs, gb))) => {
+                    put(s, gs)?;
+                    put(b, gb)?;
+                }
+                (None, None) => {}
+                _ => return Err(invalid("layer-norm gradients do not match the network")),
+            }
+        }
+        Ok(())
+    }
 }
 
 /// One layer's weights as tensors (see the module documentation for shapes).
@@ -346,6 +393,85 @@ struct HiddenTape {
     z: Tensor,
     /// (normalized activations, 1/√(var + eps)) when the layer has a LayerNorm.
     ln: Option<(Tensor, Tensor)>,
+}
+
+/// What [`MlpWeights::forward_taped`] keeps for the parameter backward: the input of every layer
+/// and the hidden layers' pre-activations (and LayerNorm statistics).
+pub struct Tape {
+    inputs: Vec<Tensor>,
+    hidden: Vec<HiddenTape>,
+}
+
+impl Tape {
+    /// Rows of the forward pass (per member for an ensemble).
+    pub fn rows(&self) -> usize {
+        let d = self.inputs[0].dims();
+        d[d.len() - 2]
+    }
+
+    /// The records of several forward passes (same network) as one over their stacked rows, in
+    /// order: the backward of the stacked record with stacked cotangents sums the passes' gradients.
+    pub fn stack(tapes: &[&Tape]) -> Result<Tape> {
+        ensure!(!tapes.is_empty(), "nothing to stack");
+        let layers = tapes[0].inputs.len();
+        ensure!(
+            tapes
+                .iter()
+                .all(|t| t.inputs.len() == layers && t.hidden.len() == tapes[0].hidden.len()),
+            "tapes of different networks"
+        );
+        let cat = |pick: &dyn Fn(&Tape) -> &Tensor| -> Result<Tensor> {
+            let parts: Vec<&Tensor> = tapes.iter().map(|t| pick(t)).collect();
+            let axis = parts[0].rank() - 2;
+            Tensor::cat(&parts, axis).ctx("stacking tapes")
+        };
+        let inputs = (0..layers)
+            .map(|i| cat(&|t: &Tape| &t.inputs[i]))
+            .collect::<Result<Vec<_>>>()?;
+        let hidden = (0..tapes[0].hidden.len())
+            .map(|i| {
+                Ok(HiddenTape {
+                    z: cat(&|t: &Tape| &t.hidden[i].z)?,
+                    ln: match &tapes[0].hidden[i].ln {
+                        Some(_) => {
+                            let ok = tapes.iter().all(|t| t.hidden[i].ln.is_some());
+                            ensure!(ok, "tapes of different networks");
+                            let xh = cat(&|t: &Tape| &t.hidden[i].ln.as_ref().unwrap().0)?;
+                            let inv = cat(&|t: &Tape| &t.hidden[i].ln.as_ref().unwrap().1)?;
+                            Some((xh, inv))
+                        }
+                        None => None,
+                    },
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Tape { inputs, hidden })
+    }
+}
+
+/// The gradients of one layer's parameters (shapes as the parameters).
+#[derive(Clone, Debug)]
+pub struct LayerGrads {
+    pub w: Tensor,
+    pub b: Tensor,
+    pub ln: Option<(Tensor, Tensor)>,
+}
+
+/// Σ over rows of a `[rows, n]` matrix as `[n]` (or of `[E, rows, n]` as `[E, 1, n]`, the
+/// ensemble's bias layout), by a ones-row matmul (candle's row reduction is slow on two cores at
+/// these shapes).
+fn column_sums(g: &Tensor) -> Result<Tensor> {
+    match *g.dims() {
+        [rows, _] => Tensor::ones((1, rows), g.dtype(), g.device())
+            .and_then(|o| o.matmul(g))
+            .and_then(|s| s.squeeze(0)),
+        [e, rows, _] => Tensor::ones((e, 1, rows), g.dtype(), g.device()).and_then(|o| o.matmul(g)),
+        _ => Err(candle_core::Error::Msg(format!(
+            "column sums of a tensor of shape {:?}",
+            g.dims()
+        ))),
+    }
+    .ctx("column sums")
 }
 
 /// Concatenates tensors along the last axis.
@@ -609,6 +735,97 @@ impl MlpWeights {
     }
 }
 
+impl MlpWeights {
+    /// Forward pass (use detached weights) that also returns the record [`MlpWeights::backward`]
+    /// needs; shapes as [`MlpWeights::forward`].
+    pub fn forward_taped(&self, x: &Tensor) -> Result<(Tensor, Tape)> {
+        let (x, _) = self.prepare_input(x)?;
+        let last = self.layers.len() - 1;
+        let mut inputs = Vec::with_capacity(last + 1);
+        let mut hidden = Vec::with_capacity(last);
+        let mut h = x;
+        for (i, l) in self.layers.iter().enumerate() {
+            let z = linear(&h, &l.w, &l.b, i)?;
+            inputs.push(h);
+            if i == last {
+                return Ok((z, Tape { inputs, hidden }));
+            }
+            let a = activate(&z, self.activation)?;
+            h = match &l.ln {
+                Some((s, b)) => {
+                    let (out, xhat, inv) =
+                        layer_norm_taped(&a, s, b).with_ctx(|| format!("layer norm {i}"))?;
+                    hidden.push(HiddenTape {
+                        z,
+                        ln: Some((xhat, inv)),
+                    });
+                    out
+                }
+                None => {
+                    hidden.push(HiddenTape { z, ln: None });
+                    a
+                }
+            };
+        }
+        Err(invalid("an MLP has at least one layer"))
+    }
+
+    /// Every parameter gradient of ⟨cotangent, f(x)⟩ for the pass recorded in `tape`, layer by
+    /// layer (no input gradient, no autograd graph).
+    pub fn backward(&self, tape: &Tape, cotangent: &Tensor) -> Result<Vec<LayerGrads>> {
+        let last = self.layers.len() - 1;
+        ensure!(
+            tape.inputs.len() == self.layers.len() && tape.hidden.len() == last,
+            "a tape of {} layers for an MLP of {}",
+            tape.inputs.len(),
+            self.layers.len()
+        );
+        let out = *self.layers[last].w.dims().last().unwrap_or(&0);
+        let expected: Vec<usize> = match self.members {
+            None => vec![tape.rows(), out],
+            Some(e) => vec![e, tape.rows(), out],
+        };
+        ensure!(
+            cotangent.dims() == expected.as_slice(),
+            "cotangent has shape {:?}, the output {expected:?}",
+            cotangent.dims()
+        );
+        let weight_grad = |i: usize, g: &Tensor| -> Result<Tensor> {
+            tape.inputs[i]
+                .t()
+                .and_then(|x| x.matmul(g))
+                .with_ctx(|| format!("weight gradient of layer {i}"))
+        };
+        let mut grads: Vec<LayerGrads> = Vec::with_capacity(self.layers.len());
+        let mut g = cotangent.clone();
+        for i in (0..=last).rev() {
+            let mut ln = None;
+            if i < last {
+                // g is the gradient at this hidden layer's output
+                if let (Some((xhat, inv)), Some((s, _))) = (&tape.hidden[i].ln, &self.layers[i].ln)
+                {
+                    let gs = column_sums(&(&g * xhat).ctx("layer-norm scale gradient")?)?;
+                    let gb = column_sums(&g)?;
+                    ln = Some((gs, gb));
+                    g = layer_norm_backward(&g, xhat, inv, s)
+                        .with_ctx(|| format!("reverse pass through layer norm {i}"))?;
+                }
+                g = activate_backward(&tape.hidden[i].z, &g, self.activation)?;
+            }
+            let gw = weight_grad(i, &g)?;
+            let gb = column_sums(&g)?;
+            if i > 0 {
+                g = g
+                    .matmul(&self.layers[i].w.t().ctx("transposing a weight")?)
+                    .with_ctx(|| format!("reverse pass through layer {i}"))?;
+            }
+            grads.push(LayerGrads { w: gw, b: gb, ln });
+        }
+        grads.reverse();
+        Ok(grads)
+    }
+}
+
 /// Input gradient of ⟨cotangent, f(x)⟩ by candle's autograd (`Var::from_tensor` on the input).
 /// Correct with tracked or detached weights, but candle still computes the weight gradients, so
 /// prefer [`MlpWeights::vjp`]; this is the reference the hand-written pass is tested against.
@@ -819,6 +1036,95 @@ mod tests {
                 close(&g, &fd, 1e-7, &format!("d/d{name} (ln {ln})"));
             }
         }
+    }
+
+    /// The hand-written parameter backward against finite differences (and so against the
+    /// autograd gradients above), for both nonlinearities with and without LayerNorm; a stacked
+    /// tape of two passes gives the sum of their gradients.
+    #[test]
+    fn hand_written_parameter_backward_matches_finite_differences() {
+        for (ln, act) in [
+            (false, Activation::Gelu),
+            (true, Activation::Gelu),
+            (false, Activation::Relu),
+            (true, Activation::Relu),
+        ] {
+            let (store, mlp, x, c) = setup(ln, act, None, 11);
+            let (y, tape) = mlp.detached().forward_taped(&x).unwrap();
+            close(
+                &vec_f64(&y),
+                &vec_f64(&mlp.detached().forward(&x).unwrap()),
+                0.0,
+                "taped forward = forward",
+            );
+            let mut grads = GradStore::default();
+            let layer_grads = mlp.detached().backward(&tape, &c).unwrap();
+            mlp.insert_grads(&mut grads, layer_grads).unwrap();
+            let eps = 1e-6;
+            for (name, var) in store.iter() {
+                let g = vec_f64(grads.get(var.as_tensor()).unwrap());
+                let base = vec_f64(var.as_tensor());
+                let mut fd = Vec::with_capacity(base.len());
+                for i in 0..base.len() {
+                    let at = |delta: f64| {
+                        let mut p = base.clone();
+                        p[i] += delta;
+                        var.set(&Tensor::from_vec(p, var.dims(), &Device::Cpu).unwrap())
+                            .unwrap();
+                        objective(&mlp.detached(), &x, &c)
+                    };
+                    fd.push((at(eps) - at(-eps)) / (2.0 * eps));
+                }
+                var.set(&Tensor::from_vec(base, var.dims(), &Device::Cpu).unwrap())
+                    .unwrap();
+                close(&g, &fd, 1e-7, &format!("d/d{name} (ln {ln}, {act:?})"));
+            }
+            // two passes stacked = the sum of the two passes' gradients
+            let x2 = (&x * 0.5).unwrap();
+            let (_, tape2) = mlp.detached().forward_taped(&x2).unwrap();
+            let stacked = Tape::stack(&[&tape, &tape2]).unwrap();
+            let c2 = Tensor::cat(&[&c, &c], 0).unwrap();
+            let both = mlp.detached().backward(&stacked, &c2).unwrap();
+            let one = mlp.detached().backward(&tape, &c).unwrap();
+            let two = mlp.detached().backward(&tape2, &c).unwrap();
+            for ((b, o), t) in both.iter().zip(&one).zip(&two) {
+                let sum = (&o.w + &t.w).unwrap();
+                close(
+                    &vec_f64(&b.w),
+                    &vec_f64(&sum),
+                    1e-12,
+                    "stacked weight grads",
+                );
+                let sum = (&o.b + &t.b).unwrap();
+                close(&vec_f64(&b.b), &vec_f64(&sum), 1e-12, "stacked bias grads");
+            }
+        }
+        // ensembles (shared input, LayerNorm): the same gradients as candle's autograd
+        for ln in [false, true] {
+            let (store, ens, x, c) = setup(ln, Activation::Gelu, Some(3), 12);
+            let auto = ens
+                .forward(&x)
+                .unwrap()
+                .mul(&c)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let (_, tape) = ens.detached().forward_taped(&x).unwrap();
+            let mut grads = GradStore::default();
+            let layer_grads = ens.detached().backward(&tape, &c).unwrap();
+            ens.insert_grads(&mut grads, layer_grads).unwrap();
+            for (name, var) in store.iter() {
+                let a = vec_f64(auto.get(var.as_tensor()).unwrap());
+                let o = vec_f64(grads.get(var.as_tensor()).unwrap());
+                close(&o, &a, 1e-12, &format!("ensemble d/d{name} (ln {ln})"));
+            }
+        }
+        // wrong cotangents are errors
+        let (_, mlp, x, c) = setup(false, Activation::Gelu, None, 1);
+        let (_, tape) = mlp.detached().forward_taped(&x).unwrap();
+        assert!(mlp.detached().backward(&tape, &c.t().unwrap()).is_err());
     }
 
     #[test]

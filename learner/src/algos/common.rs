@@ -27,7 +27,8 @@ use std::collections::HashMap;
 use std::fs;
 use std::path::Path;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::backprop::GradStore;
+use candle_core::{DType, Device, Tensor, D};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -35,14 +36,16 @@ use serde_json::Value;
 use crate::algo::Metric;
 use crate::error::{ensure, invalid, Context, LearnerError, Result};
 use crate::flow::{
-    bc_loss_sampled, clip_action, sample_actions, time_column, velocity, velocity_vjp, FlowConfig,
-    FlowPolicy,
+    bc_loss, bc_loss_sampled, clip_action, sample_actions, time_column, velocity, velocity_taped,
+    velocity_vjp, FlowConfig, FlowPolicy,
 };
-use crate::nn::{aggregate, concat_inputs, Activation, Aggregate, Mlp, MlpConfig, MlpWeights};
+use crate::nn::{
+    aggregate, concat_inputs, Activation, Aggregate, LayerGrads, Mlp, MlpConfig, MlpWeights, Tape,
+};
 use crate::optim::{clip_grad_norm, grad_norm, polyak_update, Adam, AdamConfig};
 use crate::params::ParamStore;
 use crate::replay::Batch;
-use crate::rng::{normal, tensor_from_f64, RunRng};
+use crate::rng::{normal, tensor_from_f64, uniform, RunRng};
 
 /// Network and optimization settings shared by QAM and TRQAM (keys of `key=value` assignments).
 ///
@@ -287,11 +290,13 @@ pub fn memoryless_g(k: usize, steps: usize) -> f64 {
     (2.0 * (1.0 - tau + h) / (tau + h)).sqrt()
 }
 
-/// States of one controlled rollout: X_0..X_{K−1} (where the loss is evaluated) and X_K.
-#[derive(Clone, Debug)]
+/// States of one controlled rollout: X_0..X_{K−1} (where the loss is evaluated) and X_K, with
+/// v_θ(s, X_k, τ_k) for k < K−1 and the records of those passes: they are the adjoint-matching
+/// loss's own forward values ([`adjoint_matching_grads`] reuses them).
 pub struct Rollout {
     pub xs: Vec<Tensor>,
     pub terminal: Tensor,
+    pub policy_passes: Vec<(Tensor, Tape)>,
 }
 
 /// The controlled memoryless rollout (spec §2.3) from `x0` [B, d] with noise `noise`
@@ -317,22 +322,28 @@ pub fn controlled_rollout(
     let h = 1.0 / steps as f64;
     let (dtype, dev) = (x0.dtype(), x0.device());
     let mut xs = Vec::with_capacity(steps);
+    let mut policy_passes = Vec::with_capacity(steps - 1);
     let mut x = x0.clone();
     for k in 0..steps - 1 {
         xs.push(x.clone());
         let tau = k as f64 * h;
-        let v = velocity(theta, s, &x, &time_column(tau, b, dtype, dev)?)?;
+        let (v, tape) = velocity_taped(theta, s, &x, &time_column(tau, b, dtype, dev)?)?;
         let eps = noise.get(k).ctx("rollout noise")?;
         // x + h(2v − x/(τ+h)) + √h·g·ε = x(1 − h/(τ+h)) + 2h·v + √h·g·ε
-        x = (x.affine(1.0 - h / (tau + h), 0.0)? + (v * (2.0 * h))?)
+        x = (x.affine(1.0 - h / (tau + h), 0.0)? + (&v * (2.0 * h))?)
             .and_then(|y| y + (eps * (h.sqrt() * memoryless_g(k, steps)))?)
             .with_ctx(|| format!("rollout step {k}"))?;
+        policy_passes.push((v, tape));
     }
     xs.push(x.clone());
     let tau = (steps - 1) as f64 * h;
     let v = velocity(v0, s, &x, &time_column(tau, b, dtype, dev)?)?;
     let terminal = (x + (v * h)?).ctx("rollout last (base) step")?;
-    Ok(Rollout { xs, terminal })
+    Ok(Rollout {
+        xs,
+        terminal,
+        policy_passes,
+    })
 }
 
 /// J(x)ᵀa for J the x-Jacobian of x ↦ 2v_0(s, x, t) − x/t: one reverse pass through v_0.
@@ -443,6 +454,45 @@ pub fn td_loss(
     Ok((loss, q_mean))
 }
 
+/// [`td_loss`] with a hand-written gradient: the critic runs one taped pass on detached weights
+/// and ∂L_Q/∂Q_e = 2(Q_e − y)/B goes through [`MlpWeights::backward`]. Returns (L_Q, mean
+/// Q(s, a), the critic's gradients layer by layer).
+pub fn td_loss_grads(
+    critic: &Mlp,
+    target: &Mlp,
+    t: TdInputs<'_>,
+    how: Aggregate,
+    rho: f64,
+    discount: f64,
+) -> Result<(f64, f64, Vec<LayerGrads>)> {
+    let q2 = target
+        .detached()
+        .forward_cat(&[t.s2, t.a2])?
+        .squeeze(D::Minus1)
+        .ctx("target values")?;
+    let next = aggregate(&q2, how, rho)?;
+    let y = t
+        .done
+        .affine(-discount, discount)
+        .and_then(|m| m.mul(&next))
+        .and_then(|v| v + t.r)
+        .ctx("TD target")?;
+    let weights = critic.detached();
+    let (q, tape) = weights.forward_taped(&concat_inputs(&[t.s, t.a])?)?;
+    let rows = t.s.dims2().ctx("TD observations")?.0;
+    let err = q
+        .squeeze(D::Minus1)
+        .and_then(|q| q.broadcast_sub(&y))
+        .ctx("TD error")?;
+    let loss = scalar(&err.sqr().and_then(|e| e.sum_all()).ctx("L_Q")?)? / rows as f64;
+    let q_mean = scalar(&q.mean_all().ctx("mean Q")?)?;
+    let cotangent = (err * (2.0 / rows as f64))
+        .and_then(|c| c.unsqueeze(D::Minus1))
+        .ctx("∂L_Q/∂Q")?;
+    let grads = weights.backward(&tape, &cotangent)?;
+    Ok((loss, q_mean, grads))
+}
+
 /// The adjoint-matching loss and the KL estimate of one rollout.
 pub struct AmTerms {
     /// L_AM + kl_penalty·D̂ as a tracked scalar (parameter gradients into v_θ only).
@@ -523,6 +573,87 @@ pub fn adjoint_matching(
     Ok(AmTerms { loss, am_loss, kl })
 }
 
+/// The adjoint-matching loss's values and v_θ's parameter gradients (spec §2.5).
+pub struct AmGrads {
+    /// L_AM.
+    pub am_loss: f64,
+    /// D̂ (parameters before the step).
+    pub kl: f64,
+    /// ∂(L_AM + kl_penalty·D̂)/∂θ, layer by layer.
+    pub grads: Vec<LayerGrads>,
+}
+
+/// [`adjoint_matching`] with a hand-written gradient: v_θ's values at X_0..X_{K−2} are the
+/// rollout's own (`roll.policy_passes`), one more taped pass gives X_{K−1}'s, v_0 runs once on
+/// all K·B rows, and ∂L/∂v_θ = (2/B)·(2/σ_k)·r (+ kl_penalty·(2/B)·(2h/g_k²)·(v_θ − v_0)) with
+/// r = 2(v_θ − v_0)/σ_k + σ_k·ã_k goes through [`MlpWeights::backward`] on the stacked record.
+/// `theta` must be the detached weights the rollout ran on.
+pub fn adjoint_matching_grads(
+    theta: &MlpWeights,
+    v0: &MlpWeights,
+    s: &Tensor,
+    roll: &Rollout,
+    adjoints: &[Tensor],
+    sigma_scale: f64,
+    kl_penalty: f64,
+) -> Result<AmGrads> {
+    let steps = roll.xs.len();
+    ensure!(
+        steps >= 1 && adjoints.len() == steps && roll.policy_passes.len() + 1 == steps,
+        "adjoint matching needs K states, K − 1 policy passes and K adjoints, got {}, {} and {}",
+        steps,
+        roll.policy_passes.len(),
+        adjoints.len()
+    );
+    let b = s.dims2().ctx("adjoint matching: observations")?.0;
+    let (dtype, dev) = (s.dtype(), s.device());
+    let h = 1.0 / steps as f64;
+    let rows_of = |f: &dyn Fn(usize) -> f64| -> Result<Tensor> {
+        let v: Vec<f64> = (0..steps)
+            .flat_map(|k| std::iter::repeat_n(f(k), b))
+            .collect();
+        tensor_from_f64(v, (steps * b, 1), dtype, dev)
+    };
+    let g = |k: usize| memoryless_g(k, steps);
+    let tau = rows_of(&|k| k as f64 * h)?;
+    let two_over_sigma = rows_of(&|k| 2.0 / (g(k) * sigma_scale))?;
+    let sigma = rows_of(&|k| g(k) * sigma_scale)?;
+    let kl_w = rows_of(&|k| 2.0 * h / (g(k) * g(k)))?;
+    let last_tau = time_column((steps - 1) as f64 * h, b, dtype, dev)?;
+    let (v_last, tape_last) = velocity_taped(theta, s, &roll.xs[steps - 1], &last_tau)?;
+    let mut outputs: Vec<&Tensor> = roll.policy_passes.iter().map(|(v, _)| v).collect();
+    outputs.push(&v_last);
+    let mut tapes: Vec<&Tape> = roll.policy_passes.iter().map(|(_, t)| t).collect();
+    tapes.push(&tape_last);
+    let vt = Tensor::cat(&outputs, 0).ctx("stacking v_θ")?;
+    let tape = Tape::stack(&tapes)?;
+    let s_rep = Tensor::cat(&vec![s; steps], 0).ctx("repeating observations")?;
+    let x = Tensor::cat(&roll.xs, 0).ctx("stacking rollout states")?;
+    let adj = Tensor::cat(adjoints, 0).ctx("stacking adjoints")?;
+    let vb = velocity(v0, &s_rep, &x, &tau)?;
+    let diff = (vt - vb).ctx("v_θ − v_0")?;
+    let residual = diff
+        .broadcast_mul(&two_over_sigma)
+        .and_then(|r| r + adj.broadcast_mul(&sigma)?)
+        .ctx("AM residual")?;
+    let am_loss = scalar(&residual.sqr().and_then(|r| r.sum_all()).ctx("L_AM")?)? / b as f64;
+    let weighted_sq = diff.sqr().and_then(|d| d.broadcast_mul(&kl_w)).ctx("D̂")?;
+    let kl = scalar(&weighted_sq.sum_all().ctx("D̂")?)? / b as f64;
+    let mut cotangent = residual
+        .broadcast_mul(&two_over_sigma)
+        .and_then(|c| c * (2.0 / b as f64))
+        .ctx("∂L_AM/∂v_θ")?;
+    if kl_penalty > 0.0 {
+        cotangent = diff
+            .broadcast_mul(&kl_w)
+            .and_then(|d| d * (2.0 * kl_penalty / b as f64))
+            .and_then(|d| d + cotangent)
+            .ctx("∂(λ·D̂)/∂v_θ")?;
+    }
+    let grads = theta.backward(&tape, &cotangent)?;
+    Ok(AmGrads { am_loss, kl, grads })
+}
+
 pub(crate) fn scalar(t: &Tensor) -> Result<f64> {
     t.to_dtype(DType::F64)
         .and_then(|t| t.to_scalar::<f64>())
@@ -546,7 +677,27 @@ pub struct AmScales {
 
 /// ∇_a Q(s, a) of a critic the caller supplies instead of the learned one (tests, bandits):
 /// given s [B, obs] and clipped actions [B, d], returns the gradient [B, d].
-pub type FixedCritic<'a> = &'a dyn Fn(&Tensor, &Tensor) -> Result<Tensor>;
+pub type FixedCritic<'a> = &'a (dyn Fn(&Tensor, &Tensor) -> Result<Tensor> + Sync);
+
+/// The random numbers of one update, drawn before its halves run concurrently.
+struct UpdateDraws {
+    /// x₀ and t of L_BC's interpolant.
+    bc_x0: Tensor,
+    bc_t: Tensor,
+    /// X_0 and the noise of the controlled rollout.
+    x0: Tensor,
+    noise: Tensor,
+}
+
+/// What the policy half of an update hands back: gradients of v_ψ (L_BC) and v_θ (L_AM) and
+/// telemetry.
+struct PolicyHalf {
+    grads: GradStore,
+    bc_value: f64,
+    am_loss: f64,
+    kl: f64,
+    adjoint_norm: f64,
+}
 
 /// Result of [`AmCore::update`]: telemetry and the KL estimate (for TRQAM's dual step).
 pub struct AmUpdate {
@@ -749,10 +900,9 @@ impl AmCore {
         Ok(())
     }
 
-    /// Steps v_ψ, v_θ and (with `critic`) the critic from one backward pass of `total`; returns how many
+    /// Steps v_ψ, v_θ and (with `critic`) the critic with `grads`; returns how many groups
     /// skipped their step for a non-finite gradient.
-    fn step(&mut self, total: &Tensor, critic: bool) -> Result<usize> {
-        let mut grads = total.backward().ctx("backward of the update loss")?;
+    fn step(&mut self, mut grads: GradStore, critic: bool) -> Result<usize> {
         let clip = self.config.grad_clip;
         let mut skipped = 0;
         let mut groups: Vec<(&ParamStore, &mut Adam)> = vec![
@@ -778,18 +928,17 @@ impl AmCore {
     }
 
     /// The TD loss Σ_e mean_b (Q_e(s,a) − y)² with y = r + γ(1 − terminal)·agg Q̄(s′, a′),
-    /// a′ = clip(ODE of v_θ at s′); returns (loss, mean Q(s, a)).
-    fn critic_loss(&self, batch: &Batch, rng: &mut RunRng) -> Result<(Tensor, f64)> {
+    /// a′ = clip(ODE of v_θ at s′ from `x0`); returns (loss, mean Q(s, a), the critic's
+    /// gradients).
+    fn critic_loss(&self, batch: &Batch, x0: &Tensor) -> Result<(f64, f64, GradStore)> {
         let c = &self.config;
         let s = self.tensor(&batch.observations)?;
         let a = self.tensor(&batch.actions)?;
         let r = self.tensor(&batch.rewards)?;
         let done = self.tensor(&batch.terminals)?;
         let s2 = self.tensor(&batch.next_observations)?;
-        let b = batch.len();
-        let x0 = normal(rng, (b, c.act_dim), self.dtype(), &self.device())?;
-        let a2 = sample_actions(&self.policy.net().detached(), &s2, &x0, c.flow_steps)?;
-        td_loss(
+        let a2 = sample_actions(&self.policy.net().detached(), &s2, x0, c.flow_steps)?;
+        let (loss, q_mean, layer_grads) = td_loss_grads(
             &self.critic,
             &self.critic_target,
             TdInputs {
@@ -803,7 +952,73 @@ impl AmCore {
             c.aggregate,
             c.rho,
             c.discount,
-        )
+        )?;
+        let mut grads = GradStore::default();
+        self.critic.insert_grads(&mut grads, layer_grads)?;
+        Ok((loss, q_mean, grads))
+    }
+
+    /// Steps 2–5 of an update (BC loss and its gradient, rollout, lean adjoint, adjoint matching
+    /// with v_θ's gradient), independent of the critic's step 1.
+    fn policy_half(
+        &self,
+        batch: &Batch,
+        draws: &UpdateDraws,
+        scales: AmScales,
+        fixed: Option<FixedCritic<'_>>,
+    ) -> Result<PolicyHalf> {
+        let c = &self.config;
+        let s = self.tensor(&batch.observations)?;
+        let a = self.tensor(&batch.actions)?;
+        // 2. BC
+        let bc = bc_loss(&self.bc.net().weights(), &s, &a, &draws.bc_x0, &draws.bc_t)?;
+        let bc_value = scalar(&bc)?;
+        let mut grads = bc.backward().ctx("backward of L_BC")?;
+        // 3. controlled rollout
+        let (theta_d, v0_d) = (self.policy.net().detached(), self.v0.net().detached());
+        let roll = controlled_rollout(&theta_d, &v0_d, &s, &draws.x0, &draws.noise, c.flow_steps)?;
+        // 4. lean adjoint
+        let grad = match fixed {
+            None => critic_action_grad(&self.critic_target.detached(), &s, &roll.terminal)?.0,
+            Some(f) => {
+                let mask = roll
+                    .terminal
+                    .abs()
+                    .and_then(|m| m.le(1.0))
+                    .and_then(|m| m.to_dtype(self.dtype()))
+                    .ctx("clip mask")?;
+                f(&s, &clip_action(&roll.terminal)?)?
+                    .mul(&mask)
+                    .ctx("fixed critic gradient")?
+            }
+        };
+        let a_k = (grad * (-scales.adjoint)).ctx("ã_K")?;
+        let adjoint_norm = scalar(
+            &a_k.sqr()
+                .and_then(|t| t.sum(1))
+                .and_then(|t| t.sqrt())
+                .and_then(|t| t.mean_all())
+                .ctx("|ã_K|")?,
+        )?;
+        let adjoints = lean_adjoint(&v0_d, &s, &roll.xs, &a_k)?;
+        // 5. adjoint matching on v_θ, gradient by hand through the rollout's own passes
+        let am = adjoint_matching_grads(
+            &theta_d,
+            &v0_d,
+            &s,
+            &roll,
+            &adjoints,
+            scales.sigma,
+            scales.kl_penalty,
+        )?;
+        self.policy.net().insert_grads(&mut grads, am.grads)?;
+        Ok(PolicyHalf {
+            grads,
+            bc_value,
+            am_loss: am.am_loss,
+            kl: am.kl,
+            adjoint_norm,
+        })
     }
 
     /// One L_BC step on v_ψ alone (BC pretraining, spec §4); call [`AmCore::sync_policy_from_bc`]
@@ -844,6 +1059,11 @@ impl AmCore {
 
     /// One update (spec §2 steps 1–6, with the scaling of `scales`). With `fixed` the critic is
     /// not learned: ã_K comes from the given ∇_a Q, and the critic and Q̄ are left alone.
+    ///
+    /// The critic's TD step (1) and the policy's steps (2–5) touch disjoint parameters and read
+    /// only parameters from before the update, so they run concurrently on the rayon pool; every
+    /// random number is drawn first, in a fixed order, so the result does not depend on the
+    /// scheduling (or on the number of threads).
     pub fn update(
         &mut self,
         batch: &Batch,
@@ -853,72 +1073,45 @@ impl AmCore {
     ) -> Result<AmUpdate> {
         self.check_batch(batch)?;
         let c = self.config.clone();
-        // 1. critic
-        let critic = match fixed {
-            None => Some(self.critic_loss(batch, rng)?),
+        let (b, d) = (batch.len(), c.act_dim);
+        let (dtype, dev) = (self.dtype(), self.device());
+        let target_x0 = match fixed {
+            None => Some(normal(rng, (b, d), dtype, &dev)?),
             Some(_) => None,
         };
-        let s = self.tensor(&batch.observations)?;
-        let a = self.tensor(&batch.actions)?;
-        let b = batch.len();
-        // 2. BC
-        let bc = bc_loss_sampled(&self.bc.net().weights(), &s, &a, rng)?;
-        // 3. controlled rollout
-        let (theta_d, v0_d) = (self.policy.net().detached(), self.v0.net().detached());
-        let x0 = normal(rng, (b, c.act_dim), self.dtype(), &self.device())?;
-        let noise = normal(
-            rng,
-            (c.flow_steps.saturating_sub(1).max(1), b, c.act_dim),
-            self.dtype(),
-            &self.device(),
-        )?;
-        let roll = controlled_rollout(&theta_d, &v0_d, &s, &x0, &noise, c.flow_steps)?;
-        // 4. lean adjoint
-        let grad = match fixed {
-            None => critic_action_grad(&self.critic_target.detached(), &s, &roll.terminal)?.0,
-            Some(f) => {
-                let mask = roll
-                    .terminal
-                    .abs()
-                    .and_then(|m| m.le(1.0))
-                    .and_then(|m| m.to_dtype(self.dtype()))
-                    .ctx("clip mask")?;
-                f(&s, &clip_action(&roll.terminal)?)?
-                    .mul(&mask)
-                    .ctx("fixed critic gradient")?
-            }
+        let draws = UpdateDraws {
+            bc_x0: normal(rng, (b, d), dtype, &dev)?,
+            bc_t: uniform(rng, 0.0, 1.0, (b, 1), dtype, &dev)?,
+            x0: normal(rng, (b, d), dtype, &dev)?,
+            noise: normal(
+                rng,
+                (c.flow_steps.saturating_sub(1).max(1), b, d),
+                dtype,
+                &dev,
+            )?,
         };
-        let a_k = (grad * (-scales.adjoint)).ctx("ã_K")?;
-        let adjoint_norm = scalar(
-            &a_k.sqr()
-                .and_then(|t| t.sum(1))
-                .and_then(|t| t.sqrt())
-                .and_then(|t| t.mean_all())
-                .ctx("|ã_K|")?,
-        )?;
-        let adjoints = lean_adjoint(&v0_d, &s, &roll.xs, &a_k)?;
-        // 5. adjoint matching on v_θ
-        let am = adjoint_matching(
-            &self.policy.net().weights(),
-            &v0_d,
-            &s,
-            &roll.xs,
-            &adjoints,
-            scales.sigma,
-            scales.kl_penalty,
-        )?;
-        // 6. one backward, three Adam steps, Polyak
-        let bc_value = scalar(&bc)?;
-        let mut total = (am.loss + bc).ctx("L_BC + L_θ")?;
+        let this = &*self;
+        let (critic, policy) = rayon::join(
+            || -> Result<Option<(GradStore, f64, f64)>> {
+                let Some(x0) = &target_x0 else {
+                    return Ok(None);
+                };
+                let (value, q_mean, grads) = this.critic_loss(batch, x0)?;
+                Ok(Some((grads, value, q_mean)))
+            },
+            || this.policy_half(batch, &draws, scales, fixed),
+        );
+        let (critic, policy) = (critic?, policy?);
+        // 6. three Adam steps, Polyak
+        let mut grads = policy.grads;
         let (critic_value, q_mean) = match critic {
-            Some((lq, qm)) => {
-                let v = scalar(&lq)?;
-                total = (total + lq).ctx("L_Q + L_BC + L_θ")?;
-                (v, qm)
+            Some((g, v, q)) => {
+                grads.extend(g).ctx("merging the critic's gradients")?;
+                (v, q)
             }
             None => (0.0, 0.0),
         };
-        let skipped = self.step(&total, fixed.is_none())?;
+        let skipped = self.step(grads, fixed.is_none())?;
         if fixed.is_none() {
             polyak_update(&self.critic_target_store, &self.critic_store, c.tau)?;
         }
@@ -926,14 +1119,17 @@ impl AmCore {
         self.updates += 1;
         let metrics = vec![
             ("train/critic_loss".to_string(), critic_value),
-            ("train/bc_loss".to_string(), bc_value),
-            ("train/am_loss".to_string(), am.am_loss),
+            ("train/bc_loss".to_string(), policy.bc_value),
+            ("train/am_loss".to_string(), policy.am_loss),
             ("train/q_mean".to_string(), q_mean),
-            ("train/adjoint_norm".to_string(), adjoint_norm),
-            ("train/path_kl".to_string(), am.kl),
+            ("train/adjoint_norm".to_string(), policy.adjoint_norm),
+            ("train/path_kl".to_string(), policy.kl),
             ("train/nonfinite_grads".to_string(), skipped as f64),
         ];
-        Ok(AmUpdate { metrics, kl: am.kl })
+        Ok(AmUpdate {
+            metrics,
+            kl: policy.kl,
+        })
     }
 
     /// Writes every store and optimizer state, and `state` (the caller's scalars) with the
@@ -1835,5 +2031,183 @@ mod tests {
             config_from_json::<Outer>(r#"{"lr": 0.5}"#).unwrap().am.lr,
             0.5
         );
+    }
+
+    /// The hand-written TD gradient equals candle's autograd of [`td_loss`] for an ensemble
+    /// with LayerNorm under every aggregation; the values agree too.
+    #[test]
+    fn hand_written_td_gradient_equals_autograd() {
+        let dev = Device::Cpu;
+        let mut rng = seeded(31);
+        let mut store = ParamStore::new(DType::F64, &dev).unwrap();
+        let cfg = MlpConfig::new(5, &[12, 10], 1).with_layer_norm(true);
+        let critic = Mlp::new_ensemble(&mut store, "q", &cfg, 3, &mut rng).unwrap();
+        let target_store = store.deep_copy().unwrap();
+        let target = critic.bind(&target_store).unwrap();
+        for (_, v) in target_store.iter() {
+            let n = normal(&mut rng, v.dims(), DType::F64, &dev).unwrap();
+            v.set(&(v.as_tensor() + (n * 0.1).unwrap()).unwrap())
+                .unwrap();
+        }
+        let b = 7;
+        let t = |shape: &[usize], rng: &mut RunRng| {
+            normal(rng, shape.to_vec(), DType::F64, &dev).unwrap()
+        };
+        let (s, a, r, s2, a2) = (
+            t(&[b, 3], &mut rng),
+            t(&[b, 2], &mut rng),
+            t(&[b], &mut rng),
+            t(&[b, 3], &mut rng),
+            t(&[b, 2], &mut rng),
+        );
+        let done = t64(vec![0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0], &[b]);
+        for how in [Aggregate::MeanStd, Aggregate::Min, Aggregate::Mean] {
+            let inputs = || TdInputs {
+                s: &s,
+                a: &a,
+                r: &r,
+                done: &done,
+                s2: &s2,
+                a2: &a2,
+            };
+            let (loss, q_ref) = td_loss(&critic, &target, inputs(), how, 0.5, 0.9).unwrap();
+            let auto = loss.backward().unwrap();
+            let (value, q_mean, lg) =
+                td_loss_grads(&critic, &target, inputs(), how, 0.5, 0.9).unwrap();
+            let reference = scalar(&loss).unwrap();
+            assert!(
+                (value - reference).abs() <= 1e-12 * reference,
+                "{how:?}: L_Q"
+            );
+            assert!((q_mean - q_ref).abs() <= 1e-12 * q_ref.abs().max(1.0));
+            let mut grads = GradStore::default();
+            critic.insert_grads(&mut grads, lg).unwrap();
+            for (name, var) in store.iter() {
+                let x = vec_f64(auto.get(var.as_tensor()).unwrap());
+                let o = vec_f64(grads.get(var.as_tensor()).unwrap());
+                assert!(x.iter().any(|g| g.abs() > 1e-8), "{name}: zero gradient");
+                close(&o, &x, 1e-10, &format!("{how:?}: ∂L_Q/∂{name}"));
+            }
+        }
+    }
+
+    /// The hand-written adjoint-matching gradient (rollout passes reused, v_θ's parameter
+    /// backward by hand) equals candle's autograd of the reference [`adjoint_matching`] loss,
+    /// with and without the external-λ penalty and with LayerNorm; the values agree too.
+    #[test]
+    fn hand_written_adjoint_matching_gradient_equals_autograd() {
+        let dev = Device::Cpu;
+        for (ln, penalty) in [(false, 0.0), (false, 2.5), (true, 0.0), (true, 1.5)] {
+            let (theta_store, theta) = flow64(3, &[16, 12], ln, 21);
+            let (_s2, v0) = flow64(3, &[16, 12], ln, 22);
+            let (tw, vw) = (theta.net().detached(), v0.net().detached());
+            let (steps, b) = (5, 6);
+            let mut rng = seeded(23);
+            let s = normal(&mut rng, (b, 3), DType::F64, &dev).unwrap();
+            let x0 = normal(&mut rng, (b, 2), DType::F64, &dev).unwrap();
+            let noise = normal(&mut rng, (steps - 1, b, 2), DType::F64, &dev).unwrap();
+            let roll = controlled_rollout(&tw, &vw, &s, &x0, &noise, steps).unwrap();
+            let adj: Vec<Tensor> = (0..steps)
+                .map(|_| normal(&mut rng, (b, 2), DType::F64, &dev).unwrap())
+                .collect();
+            let reference = adjoint_matching(
+                &theta.net().weights(),
+                &vw,
+                &s,
+                &roll.xs,
+                &adj,
+                0.8,
+                penalty,
+            )
+            .unwrap();
+            let auto = reference.loss.backward().unwrap();
+            let ours = adjoint_matching_grads(&tw, &vw, &s, &roll, &adj, 0.8, penalty).unwrap();
+            assert!((ours.am_loss - reference.am_loss).abs() <= 1e-12 * reference.am_loss);
+            assert!((ours.kl - reference.kl).abs() <= 1e-12 * reference.kl.max(1e-300));
+            let mut grads = GradStore::default();
+            theta.net().insert_grads(&mut grads, ours.grads).unwrap();
+            for (name, var) in theta_store.iter() {
+                let a = vec_f64(auto.get(var.as_tensor()).unwrap());
+                let o = vec_f64(grads.get(var.as_tensor()).unwrap());
+                assert!(a.iter().any(|g| g.abs() > 1e-6), "{name}: gradient is zero");
+                close(&o, &a, 1e-10, &format!("∂L/∂{name} (ln {ln}, λ {penalty})"));
+            }
+        }
+    }
+
+    /// Where an update's time goes, phase by phase, at the default 256×3 / E = 2 / B = 256 / K = 10
+    /// (run with `RAYON_NUM_THREADS=1 cargo test --release -p gyro-learner phase_profile --
+    /// --ignored --nocapture`; with more threads the two halves overlap inside `update`).
+    #[test]
+    #[ignore]
+    fn phase_profile() {
+        use std::time::Instant;
+        let mut rng = seeded(3);
+        let config = AmConfig::default();
+        let mut core = AmCore::new(&config, &mut rng).unwrap();
+        let batch = random_batch(&mut rng, 256).unwrap();
+        let scales = AmScales {
+            adjoint: 1.0,
+            sigma: 1.0,
+            kl_penalty: 0.0,
+        };
+        let reps = 10;
+        let mut totals: Vec<(&'static str, f64)> = Vec::new();
+        fn add(totals: &mut Vec<(&'static str, f64)>, name: &'static str, t: Instant) {
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            match totals.iter_mut().find(|(n, _)| *n == name) {
+                Some((_, v)) => *v += ms,
+                None => totals.push((name, ms)),
+            }
+        }
+        for rep in 0..reps + 2 {
+            let (b, d) = (256, 2);
+            let dev = Device::Cpu;
+            let x0c = normal(&mut rng, (b, d), DType::F32, &dev).unwrap();
+            let draws = UpdateDraws {
+                bc_x0: normal(&mut rng, (b, d), DType::F32, &dev).unwrap(),
+                bc_t: uniform(&mut rng, 0.0, 1.0, (b, 1), DType::F32, &dev).unwrap(),
+                x0: normal(&mut rng, (b, d), DType::F32, &dev).unwrap(),
+                noise: normal(&mut rng, (9, b, d), DType::F32, &dev).unwrap(),
+            };
+            let t = Instant::now();
+            let (_, _, gc) = core.critic_loss(&batch, &x0c).unwrap();
+            add(&mut totals, "critic: target sampling + TD + backward", t);
+            let s = core.tensor(&batch.observations).unwrap();
+            let (theta_d, v0_d) = (core.policy.net().detached(), core.v0.net().detached());
+            let t = Instant::now();
+            let roll =
+                controlled_rollout(&theta_d, &v0_d, &s, &draws.x0, &draws.noise, 10).unwrap();
+            add(&mut totals, "policy: controlled rollout (taped)", t);
+            let t = Instant::now();
+            let grad = critic_action_grad(&core.critic_target.detached(), &s, &roll.terminal)
+                .unwrap()
+                .0;
+            add(&mut totals, "policy: critic action gradient", t);
+            let t = Instant::now();
+            let adjoints = lean_adjoint(&v0_d, &s, &roll.xs, &(grad * -1.0).unwrap()).unwrap();
+            add(&mut totals, "policy: lean adjoint (K VJPs)", t);
+            let t = Instant::now();
+            adjoint_matching_grads(&theta_d, &v0_d, &s, &roll, &adjoints, 1.0, 0.0).unwrap();
+            add(&mut totals, "policy: adjoint matching + hand backward", t);
+            let t = Instant::now();
+            let mut half = core.policy_half(&batch, &draws, scales, None).unwrap();
+            add(&mut totals, "policy half (all of the above + BC)", t);
+            let t = Instant::now();
+            half.grads.extend(gc).unwrap();
+            core.step(half.grads, true).unwrap();
+            polyak_update(&core.critic_target_store, &core.critic_store, 0.005).unwrap();
+            polyak_update(&core.v0_store, &core.bc_store, 0.005).unwrap();
+            add(&mut totals, "clip + Adam (3 groups) + Polyak", t);
+            let t = Instant::now();
+            core.update(&batch, &mut rng, scales, None).unwrap();
+            add(&mut totals, "whole update (halves concurrent)", t);
+            if rep < 2 {
+                totals.clear();
+            }
+        }
+        for (n, v) in &totals {
+            eprintln!("{n:<44} {:8.2} ms", v / reps as f64);
+        }
     }
 }
