@@ -173,9 +173,9 @@ async fn drive(c: &Client, url: &str) {
     let empty = c.find(Locator::Id("no-runs")).await.unwrap();
     assert!(empty.is_displayed().await.unwrap(), "no runs yet");
 
-    // Start a small BC run from the page's form: long enough (20 000 tiny updates) to watch.
+    // Start a small BC run from the page's form: long enough (50 000 tiny updates) to watch.
     set_field(c, "algo", "bc").await;
-    set_field(c, "offline_steps", "20000").await;
+    set_field(c, "offline_steps", "50000").await;
     set_field(c, "online_steps", "0").await;
     set_field(
         c,
@@ -260,7 +260,7 @@ async fn drive(c: &Client, url: &str) {
             .filter(|s| s == "stopped" || s == "finished")
     })
     .await;
-    assert_eq!(end, "stopped", "stopped before its 20 000 updates");
+    assert_eq!(end, "stopped", "stopped before its 50 000 updates");
 }
 
 #[test]
