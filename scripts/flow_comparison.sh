@@ -17,7 +17,7 @@ ONLINE=${ONLINE:-1000}
 HIDDEN=${HIDDEN:-128x2}
 ENVS=${ENVS:-8}
 EPISODES=${EPISODES:-1000}
-export CANDLE_NUM_THREADS=${CANDLE_NUM_THREADS:-2} RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
+export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-1}
 start=$(date +%s)
 cargo build --release -q -p gyro-server
 bin=target/release/gyro-server

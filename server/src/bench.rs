@@ -327,7 +327,7 @@ fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
         ms_per_update: 1e3 / ups,
         gflop_per_update: gflop,
         gflop_per_s: gflop.map(|g| g * ups),
-        threads: std::env::var("CANDLE_NUM_THREADS").unwrap_or_else(|_| "default".into()),
+        threads: std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into()),
     };
     if args.json {
         println!("{}", serde_json::to_string(&report)?);

@@ -49,6 +49,14 @@ enum Command {
 }
 
 fn main() -> std::process::ExitCode {
+    // candle sizes each matmul's thread team from RAYON_NUM_THREADS. The learners' updates run
+    // their independent parts on threads of their own (see gyro_learner::algos::common), which
+    // beats splitting every small matmul across cores (TRQAM 256×3 on 2 cores: 11.6 against
+    // 6.4 updates/s, BENCHMARKS.md), so one thread per matmul is the default. Set before any
+    // thread exists; the simulator's pools are sized explicitly and are not affected.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),

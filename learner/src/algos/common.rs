@@ -583,14 +583,31 @@ pub struct AmGrads {
     pub grads: Vec<LayerGrads>,
 }
 
+/// v_0(s, X_k, τ_k) at every rollout state, as one K·B-row pass: the reference side of L_AM.
+pub fn reference_velocities(v0: &MlpWeights, s: &Tensor, xs: &[Tensor]) -> Result<Tensor> {
+    let steps = xs.len();
+    ensure!(steps >= 1, "no rollout states");
+    let b = s.dims2().ctx("reference velocities: observations")?.0;
+    let h = 1.0 / steps as f64;
+    let taus: Vec<f64> = (0..steps)
+        .flat_map(|k| std::iter::repeat_n(k as f64 * h, b))
+        .collect();
+    let tau = tensor_from_f64(taus, (steps * b, 1), s.dtype(), s.device())?;
+    let s_rep = Tensor::cat(&vec![s; steps], 0).ctx("repeating observations")?;
+    let x = Tensor::cat(xs, 0).ctx("stacking rollout states")?;
+    velocity(v0, &s_rep, &x, &tau)
+}
+
 /// [`adjoint_matching`] with a hand-written gradient: v_θ's values at X_0..X_{K−2} are the
 /// rollout's own (`roll.policy_passes`), one more taped pass gives X_{K−1}'s, v_0 runs once on
 /// all K·B rows, and ∂L/∂v_θ = (2/B)·(2/σ_k)·r (+ kl_penalty·(2/B)·(2h/g_k²)·(v_θ − v_0)) with
 /// r = 2(v_θ − v_0)/σ_k + σ_k·ã_k goes through [`MlpWeights::backward`] on the stacked record.
-/// `theta` must be the detached weights the rollout ran on.
+/// `theta` must be the detached weights the rollout ran on; `vb` is
+/// [`reference_velocities`] of the rollout (computed by the caller, so it can overlap the
+/// adjoint).
 pub fn adjoint_matching_grads(
     theta: &MlpWeights,
-    v0: &MlpWeights,
+    vb: &Tensor,
     s: &Tensor,
     roll: &Rollout,
     adjoints: &[Tensor],
@@ -615,7 +632,6 @@ pub fn adjoint_matching_grads(
         tensor_from_f64(v, (steps * b, 1), dtype, dev)
     };
     let g = |k: usize| memoryless_g(k, steps);
-    let tau = rows_of(&|k| k as f64 * h)?;
     let two_over_sigma = rows_of(&|k| 2.0 / (g(k) * sigma_scale))?;
     let sigma = rows_of(&|k| g(k) * sigma_scale)?;
     let kl_w = rows_of(&|k| 2.0 * h / (g(k) * g(k)))?;
@@ -627,10 +643,13 @@ pub fn adjoint_matching_grads(
     tapes.push(&tape_last);
     let vt = Tensor::cat(&outputs, 0).ctx("stacking v_θ")?;
     let tape = Tape::stack(&tapes)?;
-    let s_rep = Tensor::cat(&vec![s; steps], 0).ctx("repeating observations")?;
-    let x = Tensor::cat(&roll.xs, 0).ctx("stacking rollout states")?;
     let adj = Tensor::cat(adjoints, 0).ctx("stacking adjoints")?;
-    let vb = velocity(v0, &s_rep, &x, &tau)?;
+    ensure!(
+        vb.dims() == vt.dims(),
+        "reference velocities of shape {:?} for v_θ of shape {:?}",
+        vb.dims(),
+        vt.dims()
+    );
     let diff = (vt - vb).ctx("v_θ − v_0")?;
     let residual = diff
         .broadcast_mul(&two_over_sigma)
@@ -1000,11 +1019,20 @@ impl AmCore {
                 .and_then(|t| t.mean_all())
                 .ctx("|ã_K|")?,
         )?;
-        let adjoints = lean_adjoint(&v0_d, &s, &roll.xs, &a_k)?;
+        // the adjoint and v_0 at the rollout states are independent: overlap them
+        let (adjoints, vb) = std::thread::scope(|scope| {
+            let vb = scope.spawn(|| reference_velocities(&v0_d, &s, &roll.xs));
+            let adjoints = lean_adjoint(&v0_d, &s, &roll.xs, &a_k);
+            let vb = vb
+                .join()
+                .unwrap_or_else(|_| Err(invalid("the reference pass panicked")));
+            (adjoints, vb)
+        });
+        let (adjoints, vb) = (adjoints?, vb?);
         // 5. adjoint matching on v_θ, gradient by hand through the rollout's own passes
         let am = adjoint_matching_grads(
             &theta_d,
-            &v0_d,
+            &vb,
             &s,
             &roll,
             &adjoints,
@@ -1091,16 +1119,21 @@ impl AmCore {
             )?,
         };
         let this = &*self;
-        let (critic, policy) = rayon::join(
-            || -> Result<Option<(GradStore, f64, f64)>> {
-                let Some(x0) = &target_x0 else {
-                    return Ok(None);
-                };
-                let (value, q_mean, grads) = this.critic_loss(batch, x0)?;
-                Ok(Some((grads, value, q_mean)))
-            },
-            || this.policy_half(batch, &draws, scales, fixed),
-        );
+        let critic_half = || -> Result<Option<(GradStore, f64, f64)>> {
+            let Some(x0) = &target_x0 else {
+                return Ok(None);
+            };
+            let (value, q_mean, grads) = this.critic_loss(batch, x0)?;
+            Ok(Some((grads, value, q_mean)))
+        };
+        let (critic, policy) = std::thread::scope(|scope| {
+            let critic = scope.spawn(critic_half);
+            let policy = this.policy_half(batch, &draws, scales, fixed);
+            let critic = critic
+                .join()
+                .unwrap_or_else(|_| Err(invalid("the critic half of the update panicked")));
+            (critic, policy)
+        });
         let (critic, policy) = (critic?, policy?);
         // 6. three Adam steps, Polyak
         let mut grads = policy.grads;
@@ -2121,7 +2154,8 @@ mod tests {
             )
             .unwrap();
             let auto = reference.loss.backward().unwrap();
-            let ours = adjoint_matching_grads(&tw, &vw, &s, &roll, &adj, 0.8, penalty).unwrap();
+            let vb = reference_velocities(&vw, &s, &roll.xs).unwrap();
+            let ours = adjoint_matching_grads(&tw, &vb, &s, &roll, &adj, 0.8, penalty).unwrap();
             assert!((ours.am_loss - reference.am_loss).abs() <= 1e-12 * reference.am_loss);
             assert!((ours.kl - reference.kl).abs() <= 1e-12 * reference.kl.max(1e-300));
             let mut grads = GradStore::default();
@@ -2188,7 +2222,8 @@ mod tests {
             let adjoints = lean_adjoint(&v0_d, &s, &roll.xs, &(grad * -1.0).unwrap()).unwrap();
             add(&mut totals, "policy: lean adjoint (K VJPs)", t);
             let t = Instant::now();
-            adjoint_matching_grads(&theta_d, &v0_d, &s, &roll, &adjoints, 1.0, 0.0).unwrap();
+            let vb = reference_velocities(&v0_d, &s, &roll.xs).unwrap();
+            adjoint_matching_grads(&theta_d, &vb, &s, &roll, &adjoints, 1.0, 0.0).unwrap();
             add(&mut totals, "policy: adjoint matching + hand backward", t);
             let t = Instant::now();
             let mut half = core.policy_half(&batch, &draws, scales, None).unwrap();
