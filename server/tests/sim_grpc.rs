@@ -1,4 +1,11 @@
 //! `gyro-server sim` as clients see it: real server processes on loopback, real gRPC calls.
+//!
+//! The protocol tests (lifecycle, autoreset, bit-exact observations, pipelining, in-band errors,
+//! isolation between clients, full-size batches, health and reflection) are a conformance suite
+//! for any simulator backend: with `GYRO_SIM_CONFORMANCE_URL=http://HOST:PORT` they run against
+//! that server instead of a spawned `gyro-server sim` (its observations must equal the `gyro-sim`
+//! reference bit for bit, as the protocol requires). The tests that need our own process (flags,
+//! limits, SIGTERM, startup checks) always spawn it.
 
 use std::io::{BufRead, BufReader};
 use std::process::{Child, ChildStdout, Command, Stdio};
@@ -19,6 +26,46 @@ struct Server {
     addr: String,
     // Kept open so the server never writes to a closed pipe.
     _stdout: BufReader<ChildStdout>,
+}
+
+/// The server a conformance test talks to: an external backend or a spawned `gyro-server sim`.
+enum Backend {
+    External(String),
+    Spawned(Server),
+}
+
+impl Backend {
+    fn start() -> Backend {
+        match std::env::var("GYRO_SIM_CONFORMANCE_URL") {
+            Ok(url) if !url.trim().is_empty() => Backend::External(url.trim().to_string()),
+            _ => Backend::Spawned(Server::start(&[])),
+        }
+    }
+
+    async fn client(&self) -> SimulatorClient<Channel> {
+        match self {
+            Backend::External(url) => {
+                let channel = Channel::from_shared(url.clone())
+                    .expect("GYRO_SIM_CONFORMANCE_URL is a URL")
+                    .connect()
+                    .await
+                    .expect("connects to GYRO_SIM_CONFORMANCE_URL");
+                SimulatorClient::new(channel).max_decoding_message_size(16 << 20)
+            }
+            Backend::Spawned(server) => server.client().await,
+        }
+    }
+
+    async fn channel(&self) -> Channel {
+        match self {
+            Backend::External(url) => Channel::from_shared(url.clone())
+                .expect("GYRO_SIM_CONFORMANCE_URL is a URL")
+                .connect()
+                .await
+                .expect("connects to GYRO_SIM_CONFORMANCE_URL"),
+            Backend::Spawned(server) => server.channel().await,
+        }
+    }
 }
 
 impl Server {
@@ -139,7 +186,7 @@ fn step_of(resp: pb::SessionResponse) -> pb::StepResponse {
 
 #[tokio::test]
 async fn unary_lifecycle_create_specs_reset_step_close() {
-    let server = Server::start(&[]);
+    let server = Backend::start();
     let mut c = server.client().await;
     let created = c
         .create_batch(create(3, 42, ""))
@@ -194,7 +241,7 @@ async fn unary_lifecycle_create_specs_reset_step_close() {
 
 #[tokio::test]
 async fn autoreset_over_the_wire_truncates_then_starts_ignoring_the_action() {
-    let server = Server::start(&[]);
+    let server = Backend::start();
     let mut c = server.client().await;
     let json = r#"{"episode_steps": 3}"#;
     let a = c
@@ -242,7 +289,7 @@ async fn autoreset_over_the_wire_truncates_then_starts_ignoring_the_action() {
 
 #[tokio::test]
 async fn observations_equal_an_in_process_batch_env_bit_for_bit() {
-    let server = Server::start(&[]);
+    let server = Backend::start();
     let mut c = server.client().await;
     let json = r#"{"episode_steps": 7, "randomization": "report", "friction": "table3"}"#;
     let n = 13;
@@ -271,7 +318,7 @@ async fn observations_equal_an_in_process_batch_env_bit_for_bit() {
 
 #[tokio::test]
 async fn session_pipelines_50_steps_in_order() {
-    let server = Server::start(&[]);
+    let server = Backend::start();
     let mut c = server.client().await;
     let (tx, rx) = mpsc::channel(128);
     let mut responses = c
@@ -433,7 +480,7 @@ async fn in_band_errors_keep_the_session_open() {
 
 #[tokio::test]
 async fn a_second_clients_batch_is_unaffected_and_session_batches_close_with_the_stream() {
-    let server = Server::start(&[]);
+    let server = Backend::start();
     let mut good = server.client().await;
     let mut bad = server.client().await;
     let mine = good
@@ -569,7 +616,7 @@ async fn limits_are_reported_with_proper_status_codes() {
 
 #[tokio::test]
 async fn a_full_size_batch_steps_over_the_wire() {
-    let server = Server::start(&[]);
+    let server = Backend::start();
     let mut c = server.client().await;
     let n = 65_536;
     let created = c
@@ -602,7 +649,7 @@ async fn health_reports_serving_and_reflection_lists_the_services() {
         server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
         ServerReflectionRequest,
     };
-    let server = Server::start(&[]);
+    let server = Backend::start();
     let channel = server.channel().await;
     let mut health = HealthClient::new(channel.clone());
     for service in ["", "gyro.sim.v1.Simulator"] {
