@@ -131,7 +131,30 @@ impl MlpConfig {
         );
         Ok(())
     }
+
+    /// Parameters of one network (weights, biases, LayerNorm scales and biases).
+    pub fn num_params(&self) -> usize {
+        let widths = self.widths();
+        let layers = widths.len() - 1;
+        widths
+            .windows(2)
+            .enumerate()
+            .map(|(i, p)| {
+                let ln = if self.layer_norm && i + 1 < layers {
+                    2 * p[1]
+                } else {
+                    0
+                };
+                p[0].saturating_mul(p[1]).saturating_add(p[1] + ln)
+            })
+            .fold(0usize, |a, n| a.saturating_add(n))
+    }
 }
+
+/// The most parameters one MLP or ensemble may have (all members together): 2²⁶ ≈ 67 M, 256 MiB
+/// in f32 — 6× the official 512×4 / 10-critic ensemble. A setting beyond it is refused before
+/// anything is allocated, so one request cannot make a server allocate gigabytes.
+pub const MAX_PARAMS: usize = 1 << 26;
 
 struct LayerVars {
     w: Var,
@@ -199,6 +222,13 @@ impl Mlp {
         rng: &mut R,
     ) -> Result<Mlp> {
         config.validate()?;
+        let total = config.num_params().saturating_mul(members.unwrap_or(1));
+        ensure!(
+            total <= MAX_PARAMS,
+            "`{prefix}` would have {total} parameters ({} member(s) of widths {:?}); at most {MAX_PARAMS} are allowed",
+            members.unwrap_or(1),
+            config.widths()
+        );
         let (dtype, device) = (store.dtype(), store.device().clone());
         let widths = config.widths();
         let n_layers = widths.len() - 1;
@@ -1347,6 +1377,31 @@ mod tests {
         assert!(Mlp::new(&mut store, "w", &MlpConfig::new(3, &[0], 2), &mut seeded(4)).is_err());
         assert!(Mlp::new(&mut store, "v", &MlpConfig::new(3, &[8], 2), &mut seeded(4)).is_err());
         assert!(mlp.detached().member(0).is_err());
+        // a size beyond the parameter budget is refused before anything is allocated
+        let huge = MlpConfig::new(11, &[8192; 16], 1);
+        assert!(huge.num_params() > MAX_PARAMS);
+        match Mlp::new_ensemble(&mut store, "q", &huge, 64, &mut seeded(4)) {
+            Err(e) => assert!(e.to_string().contains("at most"), "{e}"),
+            Ok(_) => panic!("a 64 × 8192×16 ensemble was built"),
+        }
+        assert!(Mlp::new_ensemble(
+            &mut store,
+            "q",
+            &MlpConfig::new(11, &[4096; 4], 1),
+            10,
+            &mut seeded(4)
+        )
+        .is_err());
+    }
+
+    #[test]
+    fn parameter_count_matches_the_store() {
+        for ln in [false, true] {
+            let cfg = MlpConfig::new(12, &[32, 16], 2).with_layer_norm(ln);
+            let mut store = ParamStore::cpu_f32();
+            Mlp::new_ensemble(&mut store, "q", &cfg, 3, &mut seeded(1)).unwrap();
+            assert_eq!(store.num_elements(), 3 * cfg.num_params(), "ln {ln}");
+        }
     }
 
     #[test]
