@@ -9,7 +9,7 @@
 #  4. stops sim-1 and sees the run go on (its step keeps increasing, the learner logs the
 #     failover), then starts sim-1 again;
 #  5. restarts the learner container and sees the run resume from the volume (`resumes` = 1,
-#     its step goes on from the last checkpoint) and finish;
+#     its step goes on from the last checkpoint) and train on, then stops it with gyroctl;
 #  6. tears everything down (containers, network, volumes, its images), also on failure.
 #
 #   deploy/cluster-test.sh [--build] [--keep-images]
@@ -125,9 +125,10 @@ code=$(curl -s -o /dev/null -w '%{http_code}' --max-time 5 -X POST -H 'content-t
     -d '{"algo":"td3","online_steps":10}' "$http/api/runs")
 [ "$code" = 401 ] || fail "a POST without the token answered $code, not 401"
 
-# An online TD3 run small enough to finish in about a minute on two cores, checkpointing every
-# 1000 steps: it steps on both sims (instances sharded across them).
-total=10000
+# An online TD3 run with a budget no machine finishes during the test (an idle 2-core machine
+# does ≈ 1000 steps/s), checkpointing every 1000 steps: it steps on both sims (instances
+# sharded across them); the test stops it at the end.
+total=1000000
 log "starting a TD3 run with gyroctl (online_steps=$total)"
 out=$(compose run --rm -T gyroctl --json runs start --algo td3 --online-steps "$total" --seed 1 \
     --set hidden=32x2 --set batch_size=64 --set num_envs=8 --set warmup_steps=200 \
@@ -210,18 +211,21 @@ grep -qw "$resumed_from" <<<"$checkpoints" || fail "resumed from step $resumed_f
 [ "$step" -ge "$resumed_from" ] || fail "the resumed run is at step $step, before its checkpoint $resumed_from"
 log "resumed from the volume: checkpoint step-$resumed_from (interrupted near step $before, now at $step)"
 
-deadline=$((SECONDS + 150))
+# Training goes on after the resume; then the run is stopped through gyroctl.
+step=$(wait_step $((step + 500)) 60)
+log "the resumed run trains on: step $step"
+compose run --rm -T gyroctl runs stop "$run_id" >/dev/null 2>&1 || fail "gyroctl runs stop $run_id"
+deadline=$((SECONDS + 60))
 while :; do
     f=$(run_fields status step)
     read -r status step <<<"$f"
     case "$status" in
-        finished) break ;;
+        stopped) break ;;
         running|queued) ;;
-        *) fail "run ended $status at step $step" ;;
+        *) fail "run ended $status at step $step, expected stopped" ;;
     esac
-    [ "$SECONDS" -lt "$deadline" ] || fail "run not finished after 150 s (step $step)"
-    sleep 2
+    [ "$SECONDS" -lt "$deadline" ] || fail "run not stopped 60 s after gyroctl runs stop (step $step)"
+    sleep 1
 done
-[ "$step" -ge $((total - 10)) ] || fail "run finished at step $step of $total"
-log "run $run_id finished at step $step of $total after one resume"
+log "run $run_id stopped at step $step after one resume"
 log "PASS"
