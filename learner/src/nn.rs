@@ -1040,6 +1040,25 @@ mod tests {
         }
     }
 
+    /// Central differences of [`objective`] with respect to every element of `var`.
+    fn fd_param_grad(var: &Var, mlp: &Mlp, x: &Tensor, c: &Tensor, eps: f64) -> Vec<f64> {
+        let base = vec_f64(var.as_tensor());
+        let mut fd = Vec::with_capacity(base.len());
+        for i in 0..base.len() {
+            let at = |delta: f64| {
+                let mut p = base.clone();
+                p[i] += delta;
+                var.set(&Tensor::from_vec(p, var.dims(), &Device::Cpu).unwrap())
+                    .unwrap();
+                objective(&mlp.detached(), x, c)
+            };
+            fd.push((at(eps) - at(-eps)) / (2.0 * eps));
+        }
+        var.set(&Tensor::from_vec(base, var.dims(), &Device::Cpu).unwrap())
+            .unwrap();
+        fd
+    }
+
     #[test]
     fn parameter_gradients_match_finite_differences() {
         for (ln, act) in [(false, Activation::Gelu), (true, Activation::Gelu)] {
@@ -1049,20 +1068,7 @@ mod tests {
             let eps = 1e-6;
             for (name, var) in store.iter() {
                 let g = vec_f64(grads.get(var.as_tensor()).unwrap());
-                let base = vec_f64(var.as_tensor());
-                let mut fd = Vec::with_capacity(base.len());
-                for i in 0..base.len() {
-                    let at = |delta: f64| {
-                        let mut p = base.clone();
-                        p[i] += delta;
-                        var.set(&Tensor::from_vec(p, var.dims(), &Device::Cpu).unwrap())
-                            .unwrap();
-                        objective(&mlp.detached(), &x, &c)
-                    };
-                    fd.push((at(eps) - at(-eps)) / (2.0 * eps));
-                }
-                var.set(&Tensor::from_vec(base, var.dims(), &Device::Cpu).unwrap())
-                    .unwrap();
+                let fd = fd_param_grad(var, &mlp, &x, &c, eps);
                 close(&g, &fd, 1e-7, &format!("d/d{name} (ln {ln})"));
             }
         }
@@ -1093,20 +1099,7 @@ mod tests {
             let eps = 1e-6;
             for (name, var) in store.iter() {
                 let g = vec_f64(grads.get(var.as_tensor()).unwrap());
-                let base = vec_f64(var.as_tensor());
-                let mut fd = Vec::with_capacity(base.len());
-                for i in 0..base.len() {
-                    let at = |delta: f64| {
-                        let mut p = base.clone();
-                        p[i] += delta;
-                        var.set(&Tensor::from_vec(p, var.dims(), &Device::Cpu).unwrap())
-                            .unwrap();
-                        objective(&mlp.detached(), &x, &c)
-                    };
-                    fd.push((at(eps) - at(-eps)) / (2.0 * eps));
-                }
-                var.set(&Tensor::from_vec(base, var.dims(), &Device::Cpu).unwrap())
-                    .unwrap();
+                let fd = fd_param_grad(var, &mlp, &x, &c, eps);
                 close(&g, &fd, 1e-7, &format!("d/d{name} (ln {ln}, {act:?})"));
             }
             // two passes stacked = the sum of the two passes' gradients
