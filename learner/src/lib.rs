@@ -35,6 +35,7 @@ pub mod dataset;
 pub mod env;
 pub mod error;
 pub mod flow;
+pub mod gemm;
 mod io;
 pub mod nn;
 pub mod ops;

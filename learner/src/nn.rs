@@ -31,6 +31,11 @@
 //! [`MlpWeights::backward`] returns every parameter gradient of ⟨cotangent, f(x)⟩ with one large
 //! matmul per layer (xᵀ·g for weights, a ones-row product for biases) and no autograd graph.
 //! [`Mlp::insert_grads`] files them under the network's variables for the optimizer.
+//!
+//! Every product in these passes goes through [`crate::gemm::matmul`] (an AVX-512 kernel for f32
+//! on CPUs that have it, candle's matmul otherwise), so results differ from candle's in the last
+//! bits of f32 rounding, and between machines with and without AVX-512; on one machine they are
+//! deterministic.
 
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Tensor, Var, D};
@@ -38,6 +43,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ensure, invalid, Context, Result};
+use crate::gemm;
 use crate::ops;
 use crate::params::ParamStore;
 use crate::rng::tensor_from_f64;
@@ -493,9 +499,11 @@ pub struct LayerGrads {
 fn column_sums(g: &Tensor) -> Result<Tensor> {
     match *g.dims() {
         [rows, _] => Tensor::ones((1, rows), g.dtype(), g.device())
-            .and_then(|o| o.matmul(g))
+            .and_then(|o| gemm::matmul(&o, g))
             .and_then(|s| s.squeeze(0)),
-        [e, rows, _] => Tensor::ones((e, 1, rows), g.dtype(), g.device()).and_then(|o| o.matmul(g)),
+        [e, rows, _] => {
+            Tensor::ones((e, 1, rows), g.dtype(), g.device()).and_then(|o| gemm::matmul(&o, g))
+        }
         _ => Err(candle_core::Error::Msg(format!(
             "column sums of a tensor of shape {:?}",
             g.dims()
@@ -517,13 +525,15 @@ pub fn concat_inputs(inputs: &[&Tensor]) -> Result<Tensor> {
 }
 
 fn linear(x: &Tensor, w: &Tensor, b: &Tensor, layer: usize) -> Result<Tensor> {
-    x.matmul(w).and_then(|y| y.broadcast_add(b)).with_ctx(|| {
-        format!(
-            "linear layer {layer}: input {:?}, weight {:?}",
-            x.dims(),
-            w.dims()
-        )
-    })
+    gemm::matmul(x, w)
+        .and_then(|y| y.broadcast_add(b))
+        .with_ctx(|| {
+            format!(
+                "linear layer {layer}: input {:?}, weight {:?}",
+                x.dims(),
+                w.dims()
+            )
+        })
 }
 
 fn activate(z: &Tensor, act: Activation) -> Result<Tensor> {
@@ -745,18 +755,15 @@ impl MlpWeights {
             y.dims()
         );
         let wt = |i: usize| self.layers[i].w.t().ctx("transposing a weight");
-        let mut g = cotangent
-            .matmul(&wt(last)?)
-            .ctx("reverse pass through the output layer")?;
+        let mut g =
+            gemm::matmul(cotangent, &wt(last)?).ctx("reverse pass through the output layer")?;
         for i in (0..last).rev() {
             if let (Some((xhat, inv)), Some((s, _))) = (&tape[i].ln, &self.layers[i].ln) {
                 g = layer_norm_backward(&g, xhat, inv, s)
                     .with_ctx(|| format!("reverse pass through layer norm {i}"))?;
             }
             g = activate_backward(&tape[i].z, &g, self.activation)?;
-            g = g
-                .matmul(&wt(i)?)
-                .with_ctx(|| format!("reverse pass through layer {i}"))?;
+            g = gemm::matmul(&g, &wt(i)?).with_ctx(|| format!("reverse pass through layer {i}"))?;
         }
         if broadcast {
             g = g.sum(0).ctx("summing the input gradient over members")?;
@@ -823,7 +830,7 @@ impl MlpWeights {
         let weight_grad = |i: usize, g: &Tensor| -> Result<Tensor> {
             tape.inputs[i]
                 .t()
-                .and_then(|x| x.matmul(g))
+                .and_then(|x| gemm::matmul(&x, g))
                 .with_ctx(|| format!("weight gradient of layer {i}"))
         };
         let mut grads: Vec<LayerGrads> = Vec::with_capacity(self.layers.len());
@@ -845,8 +852,7 @@ impl MlpWeights {
             let gw = weight_grad(i, &g)?;
             let gb = column_sums(&g)?;
             if i > 0 {
-                g = g
-                    .matmul(&self.layers[i].w.t().ctx("transposing a weight")?)
+                g = gemm::matmul(&g, &self.layers[i].w.t().ctx("transposing a weight")?)
                     .with_ctx(|| format!("reverse pass through layer {i}"))?;
             }
             grads.push(LayerGrads { w: gw, b: gb, ln });

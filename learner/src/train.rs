@@ -215,14 +215,18 @@ pub struct Trainer<'a> {
     pub actors: Option<&'a mut dyn ActorHub>,
 }
 
-/// Events of an evaluation report under `eval/…` keys.
-pub fn eval_events(report: &EvalReport, step: u64, time: f64) -> Vec<MetricEvent> {
+/// Events of an evaluation report under `eval/…` keys; `eval/env_steps` says how many
+/// environment steps the policy had seen (learning curves against experience, not updates).
+pub fn eval_events(report: &EvalReport, step: u64, env_steps: u64, time: f64) -> Vec<MetricEvent> {
     let mut v = vec![
+        ("eval/env_steps", env_steps as f64),
         ("eval/success_rate", report.success_rate),
         ("eval/theta_mae", report.theta.mae),
         ("eval/phi_mae", report.phi.mae),
         ("eval/theta_in_bounds", report.theta.in_bounds),
         ("eval/phi_in_bounds", report.phi.in_bounds),
+        ("eval/theta_u_variation", report.theta.u_variation),
+        ("eval/phi_u_variation", report.phi.u_variation),
     ];
     if let Some(m) = report.theta.msse {
         v.push(("eval/theta_msse", m));
@@ -338,8 +342,12 @@ impl Trainer<'_> {
                 && state.updates < total_updates
             {
                 let report = this.evaluate(cfg.eval_trials)?;
-                this.sink
-                    .record(&eval_events(&report, state.updates, now(&started)))?;
+                this.sink.record(&eval_events(
+                    &report,
+                    state.updates,
+                    state.env_steps,
+                    now(&started),
+                ))?;
             }
             if cfg.checkpoint_every > 0
                 && state.updates.is_multiple_of(cfg.checkpoint_every)
@@ -508,8 +516,12 @@ impl Trainer<'_> {
         state.elapsed = t;
         self.checkpoint(&state, &replay)?;
         let report = self.evaluate(cfg.final_eval_trials)?;
-        self.sink
-            .record(&eval_events(&report, state.updates, now(&started)))?;
+        self.sink.record(&eval_events(
+            &report,
+            state.updates,
+            state.env_steps,
+            now(&started),
+        ))?;
         Ok(report)
     }
 

@@ -46,18 +46,84 @@ fn read_run(dir: &Path) -> anyhow::Result<Run> {
         .map(serde_json::from_str::<MetricEvent>)
         .collect::<Result<Vec<_>, _>>()
         .with_context(|| format!("{}: bad metrics.jsonl", dir.display()))?;
-    let variant = run
-        .algo_config
-        .get("lambda_mode")
-        .and_then(|v| v.as_str())
-        .filter(|m| *m != "internal")
-        .map(|m| format!("-{m}"))
-        .unwrap_or_default();
+    let label = run_label(&run);
     Ok(Run {
-        label: format!("{}{}", run.algo, variant),
+        label,
         report,
         events,
     })
+}
+
+/// The group a run belongs to: its algorithm and the settings that make it a different method
+/// (TRQAM's λ mode, ParPI's discrepancy/critic/offline variant, TD3's report preset), plus the
+/// randomization when it is not the nominal model. Seeds of one method share a label.
+fn run_label(run: &RunFile) -> String {
+    let cfg = &run.algo_config;
+    let text = |key: &str| cfg.get(key).and_then(|v| v.as_str()).unwrap_or_default();
+    let mut label = run.algo.clone();
+    match run.algo.as_str() {
+        "trqam" if !text("lambda_mode").is_empty() && text("lambda_mode") != "internal" => {
+            label = format!("{label}-{}", text("lambda_mode"));
+        }
+        "parpi" => {
+            label = format!("{label}-{}", text("discrepancy"));
+            if text("critic") == "sql" {
+                label.push_str("-sql");
+            }
+            if cfg.get("offline").and_then(|v| v.as_bool()) == Some(true) {
+                label.push_str("-brac");
+            }
+        }
+        "td3" => {
+            let report = gyro_learner::algos::td3::Td3Config::report();
+            if cfg.get("actor_hidden") == serde_json::to_value(&report.actor_hidden).ok().as_ref() {
+                label.push_str("-report");
+            }
+        }
+        _ => {}
+    }
+    let randomization = run.train.env.randomization;
+    if randomization != gyro_sim::config::Randomization::None {
+        label = format!("{label} [{}]", randomization.name());
+    }
+    label
+}
+
+/// Per method, the mean over seeds (and over the matching keys) of the evaluation values whose key
+/// `pick` accepts, against the environment steps seen at that evaluation (`eval/env_steps`);
+/// offline evaluations (no experience yet) are left out, and so are methods with fewer than two
+/// points.
+fn curves_by_env_steps(
+    names: &[&String],
+    groups: &BTreeMap<String, Vec<&Run>>,
+    pick: impl Fn(&str) -> bool,
+) -> Vec<(String, Vec<(f64, f64)>)> {
+    let mut curves = Vec::new();
+    for n in names {
+        let mut by_steps: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+        for r in &groups[*n] {
+            let env_steps_at: BTreeMap<u64, f64> = r
+                .events
+                .iter()
+                .filter(|e| e.key == "eval/env_steps")
+                .map(|e| (e.step, e.value))
+                .collect();
+            for e in r.events.iter().filter(|e| pick(&e.key)) {
+                if let Some(&x) = env_steps_at.get(&e.step) {
+                    by_steps.entry(x as u64).or_default().push(e.value);
+                }
+            }
+        }
+        let points: Vec<(f64, f64)> = by_steps
+            .iter()
+            .filter(|(x, _)| **x > 0)
+            .map(|(x, v)| (*x as f64, mean_std(v).0))
+            .collect();
+        if points.len() > 1 {
+            curves.push(((*n).clone(), points));
+        }
+    }
+    curves
 }
 
 fn mean_std(values: &[f64]) -> (f64, f64) {
@@ -104,71 +170,87 @@ pub fn run(args: CompareArgs) -> anyhow::Result<()> {
     for n in &names {
         md.push_str(&format!(" {n} (n={}) |", groups[*n].len()));
     }
-    md.push_str(" TD3 (report T17) | FL (report T17) |\n|---|");
+    md.push_str(
+        " TD3 (report T17) | FL (report T17) | robust TD3, randomized (report T19) |\n|---|",
+    );
     for _ in &names {
         md.push_str("---|");
     }
-    md.push_str("---|---|\n");
+    md.push_str("---|---|---|\n");
     type Pick = fn(&EvalReport) -> (Option<f64>, Option<f64>);
-    let rows: [(&str, Pick, usize, f64, &str, &str); 7] = [
+    // (row, values, digits, scale, report T17 TD3, report T17 FL, report T19 robust TD3)
+    let rows: [(&str, Pick, usize, f64, [&str; 3]); 9] = [
         (
             "success rate [%]",
             |r| (Some(r.success_rate), None),
             1,
             100.0,
-            "—",
-            "—",
+            ["—", "—", "—"],
         ),
         (
             "MAE [rad]",
             |r| (Some(r.theta.mae), Some(r.phi.mae)),
             3,
             1.0,
-            "0.16 / 0.11",
-            "0.2434 / 0.2931",
+            ["0.16 / 0.11", "0.2434 / 0.2931", "0.16 / 0.09"],
         ),
         (
             "MSSE [rad]",
             |r| (r.theta.msse, r.phi.msse),
             4,
             1.0,
-            "0.0060 / 0.0134",
-            "0 / 0",
+            ["0.0060 / 0.0134", "0 / 0", "0.0071 / 0.0131"],
         ),
         (
             "in bounds [%]",
             |r| (Some(r.theta.in_bounds), Some(r.phi.in_bounds)),
             1,
             100.0,
-            "100 / 100",
-            "100 / 100",
+            ["100 / 100", "100 / 100", "100 / 99.5"],
         ),
         (
             "rise time [s]",
             |r| (r.theta.rise_time, r.phi.rise_time),
             2,
             1.0,
-            "0.59 / 0.45",
-            "1.03 / 0.99",
+            ["0.59 / 0.45", "1.03 / 0.99", "—"],
         ),
         (
             "settling time [s]",
             |r| (r.theta.settling_time, r.phi.settling_time),
             2,
             1.0,
-            "0.79 / 0.73",
-            "1.79 / 1.90",
+            ["0.79 / 0.73", "1.79 / 1.90", "—"],
         ),
         (
             "control magnitude [V]",
             |r| (Some(r.theta.u_mean), Some(r.phi.u_mean)),
             2,
             1.0,
-            "0.86 / 0.49",
-            "1.32 / 1.05",
+            ["0.86 / 0.49", "1.32 / 1.05", "0.955 / 0.735"],
+        ),
+        (
+            "control variation per sample [V]",
+            |r| {
+                let finite = |v: f64| v.is_finite().then_some(v);
+                (
+                    finite(r.theta.u_variation_per_sample),
+                    finite(r.phi.u_variation_per_sample),
+                )
+            },
+            3,
+            1.0,
+            ["0.08 / 0.07", "0.12 / 0.07", "0.14 / 0.11"],
+        ),
+        (
+            "control variation per step [V]",
+            |r| (Some(r.theta.u_variation), Some(r.phi.u_variation)),
+            3,
+            1.0,
+            ["—", "—", "—"],
         ),
     ];
-    for (name, pick, digits, scale, td3, fl) in rows {
+    for (name, pick, digits, scale, reference) in rows {
         md.push_str(&format!("| {name} |"));
         for n in &names {
             let theta: Vec<Option<f64>> = groups[*n].iter().map(|r| pick(&r.report).0).collect();
@@ -183,7 +265,48 @@ pub fn run(args: CompareArgs) -> anyhow::Result<()> {
                 ));
             }
         }
-        md.push_str(&format!(" {td3} | {fl} |\n"));
+        md.push_str(&format!(
+            " {} | {} | {} |\n",
+            reference[0], reference[1], reference[2]
+        ));
+    }
+    // Learning curves against environment steps, where the runs recorded them (runs without
+    // online experience have none).
+    let env_curves = curves_by_env_steps(&names, &groups, |key| key == "eval/success_rate");
+    if !env_curves.is_empty() {
+        crate::plot::curves(
+            &args.out.join("learning_curves_env_steps.svg"),
+            &env_curves,
+            "success rate (mean over seeds)",
+            "environment steps",
+            0.0..1.0,
+        )?;
+        // The mean of the two axes' MAE moves long before the success rate does.
+        let mae_curves = curves_by_env_steps(&names, &groups, |key| {
+            key == "eval/theta_mae" || key == "eval/phi_mae"
+        });
+        crate::plot::curves(
+            &args.out.join("mae_env_steps.svg"),
+            &mae_curves,
+            "MAE, mean of θ and φ [rad] (mean over seeds)",
+            "environment steps",
+            0.0..std::f64::consts::PI,
+        )?;
+        for (what, curves, scale, digits, unit) in [
+            ("success", &env_curves, 100.0, 1, " %"),
+            ("MAE (mean of θ and φ, rad)", &mae_curves, 1.0, 3, ""),
+        ] {
+            md.push_str(&format!(
+                "\n| method | {what} at each evaluation (mean over seeds), by environment steps |\n|---|---|\n"
+            ));
+            for (label, points) in curves.iter() {
+                let cells: Vec<String> = points
+                    .iter()
+                    .map(|(x, y)| format!("{:.1}k: {:.digits$}{unit}", x / 1e3, scale * y))
+                    .collect();
+                md.push_str(&format!("| {label} | {} |\n", cells.join(", ")));
+            }
+        }
     }
     // Learning curves: mean success rate over seeds at each evaluation step.
     let mut curves = Vec::new();
@@ -259,4 +382,65 @@ pub fn run(args: CompareArgs) -> anyhow::Result<()> {
     print!("{md}");
     println!("\nwrote {}", args.out.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use gyro_learner::train::TrainConfig;
+    use gyro_sim::config::Randomization;
+
+    /// The label of a run whose `run.json` holds the configuration the real builder records.
+    fn label_of(algo: &str, settings: &[(&str, &str)], randomization: Randomization) -> String {
+        let settings: Vec<(String, String)> = settings
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect();
+        let (_, algo_config) = crate::train_cmd::build_algorithm(algo, &settings, 0).unwrap();
+        let mut train = TrainConfig::default();
+        train.env.randomization = randomization;
+        run_label(&RunFile {
+            algo: algo.into(),
+            algo_config,
+            train,
+            dataset: None,
+        })
+    }
+
+    #[test]
+    fn methods_get_distinct_labels_and_seeds_share_one() {
+        let none = Randomization::None;
+        assert_eq!(label_of("td3", &[], none), "td3");
+        assert_eq!(label_of("td3", &[("preset", "report")], none), "td3-report");
+        assert_eq!(label_of("sac", &[("hidden", "32x2")], none), "sac");
+        assert_eq!(
+            label_of(
+                "parpi",
+                &[("hidden", "32x2"), ("discrepancy", "hinge")],
+                none
+            ),
+            "parpi-hinge"
+        );
+        assert_eq!(
+            label_of(
+                "parpi",
+                &[("hidden", "32x2"), ("critic", "sql"), ("offline", "true")],
+                none
+            ),
+            "parpi-wd-sn-sql-brac"
+        );
+        assert_eq!(
+            label_of(
+                "trqam",
+                &[("hidden", "32x2"), ("lambda_mode", "external")],
+                none
+            ),
+            "trqam-external"
+        );
+        assert_eq!(label_of("trqam", &[("hidden", "32x2")], none), "trqam");
+        assert_eq!(
+            label_of("td3", &[("preset", "report")], Randomization::Report),
+            "td3-report [report]"
+        );
+    }
 }

@@ -68,6 +68,10 @@ pub struct TrainArgs {
     /// With --sim: seconds a step waits for a healthy server before the run fails.
     #[arg(long, default_value_t = 30.0)]
     pub sim_max_wait: f64,
+    /// Domain randomization of the online environment and of every evaluation: none, report or
+    /// original-code (default: the dataset's, or none without a dataset)
+    #[arg(long, value_name = "PRESET")]
+    pub randomization: Option<String>,
 }
 
 /// What `run.json` records.
@@ -237,6 +241,11 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     };
     if let Some(d) = &dataset {
         train.env = d.meta.env_config.clone();
+    }
+    if let Some(preset) = &args.randomization {
+        train.env.randomization = preset
+            .parse::<gyro_sim::config::Randomization>()
+            .with_context(|| format!("--randomization {preset}"))?;
     }
     std::fs::create_dir_all(args.out.join("checkpoints"))
         .with_context(|| format!("cannot create {}", args.out.display()))?;

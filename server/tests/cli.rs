@@ -95,6 +95,7 @@ fn eval_prints_the_schema_and_the_table() {
                 "settling_time",
                 "u_mean",
                 "u_variation",
+                "u_variation_per_sample",
                 "unsteady"
             ]
         );
@@ -346,5 +347,64 @@ fn train_writes_a_complete_run_directory_and_rejects_bad_settings() {
         assert_eq!(out.status.code(), Some(2), "{bad:?}: {stderr}");
         assert!(!stderr.contains("panicked"), "{stderr}");
     }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn train_online_from_scratch_under_randomization_records_it_and_env_steps() {
+    let dir = std::env::temp_dir().join(format!("gyro-train-rand-{}", std::process::id()));
+    let out_dir = dir.join("run");
+    let common = [
+        "train",
+        "--algo",
+        "td3",
+        "--offline-steps",
+        "0",
+        "--online-steps",
+        "40",
+        "--out",
+        out_dir.to_str().unwrap(),
+        "--set",
+        "hidden=16x2",
+        "num_envs=2",
+        "warmup_steps=10",
+        "batch_size=16",
+        "eval_every=10",
+        "eval_trials=2",
+        "final_eval_trials=3",
+        "checkpoint_every=0",
+        "log_every=10",
+    ];
+    let mut args = common.to_vec();
+    args.extend(["--randomization", "report"]);
+    let out = gyro(&args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let run: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out_dir.join("run.json")).unwrap()).unwrap();
+    assert_eq!(run["train"]["env"]["randomization"], "report");
+    let metrics = std::fs::read_to_string(out_dir.join("metrics.jsonl")).unwrap();
+    let env_steps: Vec<(u64, f64)> = metrics
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|e| e["key"] == "eval/env_steps")
+        .map(|e| (e["step"].as_u64().unwrap(), e["value"].as_f64().unwrap()))
+        .collect();
+    // One update per batched step once the replay holds a batch (8 batched steps of 2 envs),
+    // so the evaluation after update u has seen 2·(7 + u) environment steps; the final one all 80.
+    assert_eq!(
+        env_steps,
+        [(10, 34.0), (20, 54.0), (30, 74.0), (33, 80.0)],
+        "{metrics}"
+    );
+    let mut bad = common.to_vec();
+    bad.extend(["--randomization", "wobbly"]);
+    let out = gyro(&bad);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("wobbly"), "{stderr}");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -245,9 +245,14 @@ pub struct AxisMetrics {
     pub u_mean: f64,
     /// Mean |Δu| between consecutive control steps [V].
     pub u_variation: f64,
-    /// Mean |Δu| between consecutive samples [V] (the report's convention).
-    #[serde(skip)]
+    /// Mean |Δu| between consecutive samples [V] (the report's convention; reports written
+    /// before this field existed read as NaN).
+    #[serde(default = "not_recorded")]
     pub u_variation_per_sample: f64,
+}
+
+fn not_recorded() -> f64 {
+    f64::NAN
 }
 
 /// The result of an evaluation: the `gyro-server eval --json` schema.
@@ -516,6 +521,7 @@ mod tests {
                 "settling_time",
                 "u_mean",
                 "u_variation",
+                "u_variation_per_sample",
                 "unsteady"
             ]
         );

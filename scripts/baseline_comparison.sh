@@ -1,0 +1,140 @@
+#!/usr/bin/env bash
+# The comparison of issue 4: TD3 with the report's preset, SAC and ParPI with every discrepancy,
+# online from scratch on the gyroscope, ≥ 3 seeds and the same environment-step budget for every
+# method; first on the nominal model, then under the report's domain randomization (TD3-report,
+# SAC and one ParPI variant); then offline, ParPI-BRAC beside TRQAM on the same datasets.
+# Each phase ends with `gyro-server compare`: a table beside the report's Table 17 / Table 19
+# columns (control variation per sample, the report's convention, and per step), learning curves
+# against updates and against environment steps.
+#
+# Usage: scripts/baseline_comparison.sh [OUT_DIR]          (default runs/baseline-comparison)
+# Budgets (environment variables, defaults sized to about an hour on 2 cores):
+#   SEEDS="0 1 2"  ENV_STEPS=60000 (per online run)  ENVS=4  UPDATES_PER_STEP=2
+#   HIDDEN=64x2 (SAC and ParPI; TD3-report keeps its 700-70-10)  DISCREPANCIES="jsd rkl wd-sn wd-gp hinge"
+#   PARPI_RANDOMIZED=wd-sn  OFFLINE_STEPS=3000  PRETRAIN=1000 (TRQAM)  OFFLINE_HIDDEN=128x2
+#   DATASETS="fl-noisy mixed"  EPISODES=1000  JOBS=2 (runs at once, one thread each)
+#   BIN=path/to/gyro-server (skips the build; default: build and use target/release)
+# A run directory with a report.json is kept (rerunning resumes the comparison); wall time is
+# printed at the end.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out=${1:-runs/baseline-comparison}
+SEEDS=${SEEDS:-"0 1 2"}
+ENV_STEPS=${ENV_STEPS:-60000}
+ENVS=${ENVS:-4}
+UPDATES_PER_STEP=${UPDATES_PER_STEP:-2}
+HIDDEN=${HIDDEN:-64x2}
+DISCREPANCIES=${DISCREPANCIES:-"jsd rkl wd-sn wd-gp hinge"}
+PARPI_RANDOMIZED=${PARPI_RANDOMIZED:-wd-sn}
+OFFLINE_STEPS=${OFFLINE_STEPS:-3000}
+PRETRAIN=${PRETRAIN:-1000}
+OFFLINE_HIDDEN=${OFFLINE_HIDDEN:-128x2}
+DATASETS=${DATASETS:-"fl-noisy mixed"}
+EPISODES=${EPISODES:-1000}
+JOBS=${JOBS:-2}
+export RAYON_NUM_THREADS=1
+start=$(date +%s)
+if [ -n "${BIN:-}" ]; then
+  bin=$BIN
+else
+  cargo build --release -q -p gyro-server
+  bin=target/release/gyro-server
+fi
+mkdir -p "$out"
+
+batched=$(( ENV_STEPS / ENVS ))
+updates=$(( batched * UPDATES_PER_STEP ))
+eval_every=$(( updates / 6 ))
+online=(--offline-steps 0 --online-steps "$batched"
+        --set num_envs="$ENVS" updates_per_step="$UPDATES_PER_STEP" warmup_steps=$(( 5000 / ENVS ))
+        eval_every="$eval_every" eval_trials=50 final_eval_trials=200 checkpoint_every=0 log_every=500)
+
+# One run: `run DIR train-arguments…`; skipped when DIR already holds a finished run.
+run() {
+  local dir=$1; shift
+  if [ -f "$dir/report.json" ]; then return 0; fi
+  local t0; t0=$(date +%s)
+  if "$bin" train --out "$dir" "$@" > "$dir.log" 2>&1; then
+    echo "$(basename "$dir"): $(( $(date +%s) - t0 )) s"
+  else
+    echo "run $dir failed, see $dir.log" >&2
+    return 1
+  fi
+}
+# Runs the queued commands JOBS at a time; fails if any run failed.
+queue=()
+enqueue() { queue+=("$(printf '%q ' "$@")"); }
+drain() {
+  local failed=0 pids=()
+  for cmd in "${queue[@]}"; do
+    while [ "$(jobs -rp | wc -l)" -ge "$JOBS" ]; do wait -n || failed=1; done
+    eval "run $cmd" &
+  done
+  while [ "$(jobs -rp | wc -l)" -gt 0 ]; do wait -n || failed=1; done
+  queue=()
+  [ "$failed" = 0 ] || { echo "some runs failed" >&2; exit 1; }
+}
+
+# Phase 1: nominal model, online from scratch.
+nominal=()
+for seed in $SEEDS; do
+  d="$out/nominal/td3-report-s$seed"; nominal+=("$d")
+  enqueue "$d" --algo td3 --seed "$seed" "${online[@]}" preset=report
+  d="$out/nominal/sac-s$seed"; nominal+=("$d")
+  enqueue "$d" --algo sac --seed "$seed" "${online[@]}" hidden="$HIDDEN"
+  for disc in $DISCREPANCIES; do
+    d="$out/nominal/parpi-$disc-s$seed"; nominal+=("$d")
+    enqueue "$d" --algo parpi --seed "$seed" "${online[@]}" hidden="$HIDDEN" discrepancy="$disc"
+  done
+done
+mkdir -p "$out/nominal"
+echo "phase 1: nominal model, ${#queue[@]} runs of $ENV_STEPS environment steps ($updates updates)"
+drain
+"$bin" compare --out "$out/nominal" "${nominal[@]}" > /dev/null
+
+# Phase 2: the report's domain randomization (inertias ±30 %, friction), evaluated under it.
+randomized=()
+for seed in $SEEDS; do
+  d="$out/randomized/td3-report-s$seed"; randomized+=("$d")
+  enqueue "$d" --algo td3 --seed "$seed" --randomization report "${online[@]}" preset=report
+  d="$out/randomized/sac-s$seed"; randomized+=("$d")
+  enqueue "$d" --algo sac --seed "$seed" --randomization report "${online[@]}" hidden="$HIDDEN"
+  d="$out/randomized/parpi-$PARPI_RANDOMIZED-s$seed"; randomized+=("$d")
+  enqueue "$d" --algo parpi --seed "$seed" --randomization report "${online[@]}" hidden="$HIDDEN" \
+    discrepancy="$PARPI_RANDOMIZED"
+done
+mkdir -p "$out/randomized"
+echo "phase 2: report randomization, ${#queue[@]} runs"
+drain
+"$bin" compare --out "$out/randomized" "${randomized[@]}" > /dev/null
+
+# Phase 3: offline, ParPI-BRAC beside TRQAM on the same datasets.
+mkdir -p "$out/offline"
+for name in $DATASETS; do
+  data="$out/offline/$name.safetensors"
+  [ -f "$data" ] || "$bin" dataset --preset "$name" --episodes "$EPISODES" --seed 1000 -o "$data" > /dev/null
+done
+offline_common=(--offline-steps "$OFFLINE_STEPS" --online-steps 0
+                --set eval_every=$(( OFFLINE_STEPS / 3 )) eval_trials=50 final_eval_trials=200
+                checkpoint_every=0 log_every=250)
+for name in $DATASETS; do
+  runs=()
+  for seed in $SEEDS; do
+    d="$out/offline/$name/parpi-brac-s$seed"; runs+=("$d")
+    enqueue "$d" --algo parpi --seed "$seed" --dataset "$out/offline/$name.safetensors" \
+      "${offline_common[@]}" hidden="$OFFLINE_HIDDEN" offline=true
+    d="$out/offline/$name/trqam-s$seed"; runs+=("$d")
+    enqueue "$d" --algo trqam --seed "$seed" --dataset "$out/offline/$name.safetensors" \
+      --pretrain-steps "$PRETRAIN" "${offline_common[@]}" hidden="$OFFLINE_HIDDEN" \
+      critic_hidden="$OFFLINE_HIDDEN"
+  done
+  mkdir -p "$out/offline/$name"
+  echo "phase 3: offline on $name, ${#queue[@]} runs of $OFFLINE_STEPS updates"
+  drain
+  "$bin" compare --out "$out/offline/$name" "${runs[@]}" > /dev/null
+done
+
+for table in "$out"/nominal/comparison.md "$out"/randomized/comparison.md "$out"/offline/*/comparison.md; do
+  echo; echo "## $table"; cat "$table"
+done
+echo "wall time: $(( $(date +%s) - start )) s"
