@@ -190,7 +190,7 @@ fn gemm(m: usize, n: usize, k: usize, a: View, b: View, c: &mut [f32], scratch: 
         // Column sums (a ones row) and other thin products: padding to MR rows would waste the
         // kernel, while B's rows stream contiguously.
         // SAFETY: AVX-512F was checked before the op was applied.
-        unsafe { gemm_thin(m, n, k, a, b, c) };
+        unsafe { gemm_thin(m, n, k, a, b, c, &mut scratch.b) };
         return;
     }
     let panels = n.div_ceil(NR);
@@ -225,8 +225,17 @@ fn gemm(m: usize, n: usize, k: usize, a: View, b: View, c: &mut [f32], scratch: 
 /// fused multiply-adds from zero within a KC block, blocks added in turn — so a row comes out the
 /// same whether it is multiplied alone or inside a larger batch.
 #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f"))]
-unsafe fn gemm_thin(m: usize, n: usize, k: usize, a: View, b: View, c: &mut [f32]) {
-    let mut block = vec![0f32; n];
+unsafe fn gemm_thin(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: View,
+    b: View,
+    c: &mut [f32],
+    block: &mut Vec<f32>,
+) {
+    block.resize(n, 0.0);
+    let block = &mut block[..n];
     for i in 0..m {
         let row = &mut c[i * n..(i + 1) * n];
         for k0 in (0..k).step_by(KC) {
@@ -239,9 +248,9 @@ unsafe fn gemm_thin(m: usize, n: usize, k: usize, a: View, b: View, c: &mut [f32
                 }
             }
             if k0 == 0 {
-                row.copy_from_slice(&block);
+                row.copy_from_slice(block);
             } else {
-                for (y, v) in row.iter_mut().zip(&block) {
+                for (y, v) in row.iter_mut().zip(block.iter()) {
                     *y += *v;
                 }
             }

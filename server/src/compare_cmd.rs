@@ -89,18 +89,26 @@ fn run_label(run: &RunFile) -> String {
     label
 }
 
+/// What a learning curve is plotted against.
+#[derive(Clone, Copy, PartialEq)]
+enum Axis {
+    Updates,
+    /// The environment steps seen at that evaluation (`eval/env_steps`); offline evaluations (no
+    /// experience yet) are left out, and so are methods with fewer than two points.
+    EnvSteps,
+}
+
 /// Per method, the mean over seeds (and over the matching keys) of the evaluation values whose key
-/// `pick` accepts, against the environment steps seen at that evaluation (`eval/env_steps`);
-/// offline evaluations (no experience yet) are left out, and so are methods with fewer than two
-/// points.
-fn curves_by_env_steps(
+/// `pick` accepts, against `axis`.
+fn mean_curves(
     names: &[&String],
     groups: &BTreeMap<String, Vec<&Run>>,
     pick: impl Fn(&str) -> bool,
+    axis: Axis,
 ) -> Vec<(String, Vec<(f64, f64)>)> {
     let mut curves = Vec::new();
     for n in names {
-        let mut by_steps: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+        let mut by_x: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
         for r in &groups[*n] {
             let env_steps_at: BTreeMap<u64, f64> = r
                 .events
@@ -109,17 +117,21 @@ fn curves_by_env_steps(
                 .map(|e| (e.step, e.value))
                 .collect();
             for e in r.events.iter().filter(|e| pick(&e.key)) {
-                if let Some(&x) = env_steps_at.get(&e.step) {
-                    by_steps.entry(x as u64).or_default().push(e.value);
+                let x = match axis {
+                    Axis::Updates => Some(e.step),
+                    Axis::EnvSteps => env_steps_at.get(&e.step).map(|&v| v as u64),
+                };
+                if let Some(x) = x {
+                    by_x.entry(x).or_default().push(e.value);
                 }
             }
         }
-        let points: Vec<(f64, f64)> = by_steps
+        let points: Vec<(f64, f64)> = by_x
             .iter()
-            .filter(|(x, _)| **x > 0)
+            .filter(|(x, _)| axis == Axis::Updates || **x > 0)
             .map(|(x, v)| (*x as f64, mean_std(v).0))
             .collect();
-        if points.len() > 1 {
+        if axis == Axis::Updates || points.len() > 1 {
             curves.push(((*n).clone(), points));
         }
     }
@@ -272,7 +284,12 @@ pub fn run(args: CompareArgs) -> anyhow::Result<()> {
     }
     // Learning curves against environment steps, where the runs recorded them (runs without
     // online experience have none).
-    let env_curves = curves_by_env_steps(&names, &groups, |key| key == "eval/success_rate");
+    let env_curves = mean_curves(
+        &names,
+        &groups,
+        |key| key == "eval/success_rate",
+        Axis::EnvSteps,
+    );
     if !env_curves.is_empty() {
         crate::plot::curves(
             &args.out.join("learning_curves_env_steps.svg"),
@@ -282,9 +299,12 @@ pub fn run(args: CompareArgs) -> anyhow::Result<()> {
             0.0..1.0,
         )?;
         // The mean of the two axes' MAE moves long before the success rate does.
-        let mae_curves = curves_by_env_steps(&names, &groups, |key| {
-            key == "eval/theta_mae" || key == "eval/phi_mae"
-        });
+        let mae_curves = mean_curves(
+            &names,
+            &groups,
+            |key| key == "eval/theta_mae" || key == "eval/phi_mae",
+            Axis::EnvSteps,
+        );
         crate::plot::curves(
             &args.out.join("mae_env_steps.svg"),
             &mae_curves,
@@ -309,20 +329,12 @@ pub fn run(args: CompareArgs) -> anyhow::Result<()> {
         }
     }
     // Learning curves: mean success rate over seeds at each evaluation step.
-    let mut curves = Vec::new();
-    for n in &names {
-        let mut by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
-        for r in &groups[*n] {
-            for e in r.events.iter().filter(|e| e.key == "eval/success_rate") {
-                by_step.entry(e.step).or_default().push(e.value);
-            }
-        }
-        let points: Vec<(f64, f64)> = by_step
-            .iter()
-            .map(|(s, v)| (*s as f64, mean_std(v).0))
-            .collect();
-        curves.push(((*n).clone(), points));
-    }
+    let curves = mean_curves(
+        &names,
+        &groups,
+        |key| key == "eval/success_rate",
+        Axis::Updates,
+    );
     crate::plot::curves(
         &args.out.join("learning_curves.svg"),
         &curves,
