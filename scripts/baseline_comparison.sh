@@ -10,7 +10,11 @@
 # Usage: scripts/baseline_comparison.sh [OUT_DIR]          (default runs/baseline-comparison)
 # Budgets (environment variables, defaults sized to about an hour on 2 cores):
 #   SEEDS="0 1 2"  ENV_STEPS=60000 (per online run)  ENVS=4  UPDATES_PER_STEP=2
-#   HIDDEN=64x2 (SAC and ParPI; TD3-report keeps its 700-70-10)  DISCREPANCIES="jsd rkl wd-sn wd-gp hinge"
+#   HIDDEN=64x2 (SAC and ParPI; TD3-report keeps its 700-70-10)
+#   DISCREPANCIES="jsd rkl wd-sn wd-gp wd-gp0@0.01 hinge" (wd-gp[C][@W]: the gradient penalty
+#     W·(‖∇f‖ − C)², default C = 1 and the spec's W = 10, which drives the policy to bang-bang
+#     actions; wd-gp0@0.01 is the zero-centered penalty at the weight ParPI needs, see
+#     ParpiConfig::gp_center)
 #   PARPI_RANDOMIZED=wd-sn  OFFLINE_STEPS=3000  PRETRAIN=1000 (TRQAM)  OFFLINE_HIDDEN=128x2
 #   DATASETS="fl-noisy mixed"  EPISODES=1000  JOBS=2 (runs at once, one thread each)
 #   BIN=path/to/gyro-server (skips the build; default: build and use target/release)
@@ -24,7 +28,7 @@ ENV_STEPS=${ENV_STEPS:-60000}
 ENVS=${ENVS:-4}
 UPDATES_PER_STEP=${UPDATES_PER_STEP:-2}
 HIDDEN=${HIDDEN:-64x2}
-DISCREPANCIES=${DISCREPANCIES:-"jsd rkl wd-sn wd-gp hinge"}
+DISCREPANCIES=${DISCREPANCIES:-"jsd rkl wd-sn wd-gp wd-gp0@0.01 hinge"}
 PARPI_RANDOMIZED=${PARPI_RANDOMIZED:-wd-sn}
 OFFLINE_STEPS=${OFFLINE_STEPS:-3000}
 PRETRAIN=${PRETRAIN:-1000}
@@ -48,6 +52,18 @@ eval_every=$(( updates / 6 ))
 online=(--offline-steps 0 --online-steps "$batched"
         --set num_envs="$ENVS" updates_per_step="$UPDATES_PER_STEP" warmup_steps=$(( 5000 / ENVS ))
         eval_every="$eval_every" eval_trials=50 final_eval_trials=200 checkpoint_every=0 log_every=500)
+
+# The `--set` arguments of a DISCREPANCIES entry (wd-gp[C][@W] carries the penalty's C and W).
+parpi_set() {
+  case $1 in
+    wd-gp*)
+      local rest=${1#wd-gp} center weight
+      center=${rest%%@*}
+      [[ $rest == *@* ]] && weight=${rest#*@}
+      echo "discrepancy=wd-gp${center:+ gp_center=$center}${weight:+ gp_weight=$weight}" ;;
+    *) echo "discrepancy=$1" ;;
+  esac
+}
 
 # One run: `run DIR train-arguments…`; skipped when DIR already holds a finished run.
 run() {
@@ -84,7 +100,8 @@ for seed in $SEEDS; do
   enqueue "$d" --algo sac --seed "$seed" "${online[@]}" hidden="$HIDDEN"
   for disc in $DISCREPANCIES; do
     d="$out/nominal/parpi-$disc-s$seed"; nominal+=("$d")
-    enqueue "$d" --algo parpi --seed "$seed" "${online[@]}" hidden="$HIDDEN" discrepancy="$disc"
+    # shellcheck disable=SC2046 # parpi_set's words are separate settings
+    enqueue "$d" --algo parpi --seed "$seed" "${online[@]}" hidden="$HIDDEN" $(parpi_set "$disc")
   done
 done
 mkdir -p "$out/nominal"
@@ -100,8 +117,9 @@ for seed in $SEEDS; do
   d="$out/randomized/sac-s$seed"; randomized+=("$d")
   enqueue "$d" --algo sac --seed "$seed" --randomization report "${online[@]}" hidden="$HIDDEN"
   d="$out/randomized/parpi-$PARPI_RANDOMIZED-s$seed"; randomized+=("$d")
+  # shellcheck disable=SC2046
   enqueue "$d" --algo parpi --seed "$seed" --randomization report "${online[@]}" hidden="$HIDDEN" \
-    discrepancy="$PARPI_RANDOMIZED"
+    $(parpi_set "$PARPI_RANDOMIZED")
 done
 mkdir -p "$out/randomized"
 echo "phase 2: report randomization, ${#queue[@]} runs"

@@ -66,7 +66,24 @@ fn run_label(run: &RunFile) -> String {
             label = format!("{label}-{}", text("lambda_mode"));
         }
         "parpi" => {
+            let default = gyro_learner::algos::parpi::ParpiConfig::default();
+            let number = |key: &str| cfg.get(key).and_then(|v| v.as_f64());
             label = format!("{label}-{}", text("discrepancy"));
+            if text("discrepancy") == "wd-gp" {
+                // The penalty's centre and weight, where they differ from the spec's 1 and 10.
+                match number("gp_center") {
+                    Some(c) if c != default.gp_center => label.push_str(&format!("{c}")),
+                    _ => {}
+                }
+                match number("gp_weight") {
+                    Some(w) if w != default.gp_weight => label.push_str(&format!("@{w}")),
+                    _ => {}
+                }
+            }
+            match number("langevin_step") {
+                Some(eta) if eta != default.langevin_step => label.push_str(&format!(" η={eta}")),
+                _ => {}
+            }
             if text("critic") == "sql" {
                 label.push_str("-sql");
             }
@@ -440,6 +457,29 @@ mod tests {
                 none
             ),
             "parpi-wd-sn-sql-brac"
+        );
+        let parpi = |settings: &[(&str, &str)]| {
+            let mut all = vec![("hidden", "32x2")];
+            all.extend_from_slice(settings);
+            label_of("parpi", &all, none)
+        };
+        assert_eq!(parpi(&[("discrepancy", "wd-gp")]), "parpi-wd-gp");
+        assert_eq!(
+            parpi(&[("discrepancy", "wd-gp"), ("gp_weight", "0.1")]),
+            "parpi-wd-gp@0.1"
+        );
+        assert_eq!(
+            parpi(&[
+                ("discrepancy", "wd-gp"),
+                ("gp_center", "0"),
+                ("gp_weight", "0.01")
+            ]),
+            "parpi-wd-gp0@0.01"
+        );
+        // The penalty's settings do not rename the other discrepancies; η does.
+        assert_eq!(
+            parpi(&[("gp_weight", "0.1"), ("langevin_step", "0.0015")]),
+            "parpi-wd-sn η=0.0015"
         );
         assert_eq!(
             label_of(

@@ -106,7 +106,8 @@ pub enum Discrepancy {
     /// Estimate: W1 ≈ mean f(x_π) − mean f(x′).
     #[default]
     WdSn,
-    /// The same plus `gp_weight`·mean(‖∇_â f(s, â)‖ − 1)², â = t a′ + (1 − t) sg(a_π), t ~ U(0, 1).
+    /// The same plus `gp_weight`·mean(‖∇_â f(s, â)‖ − c)², â = t a′ + (1 − t) sg(a_π), t ~ U(0, 1),
+    /// c = `gp_center` (1, the spec's WGAN-GP penalty, by default; see [`ParpiConfig::gp_center`]).
     WdGp,
     /// L_D = mean relu(1 − f(x_π)) + mean relu(1 + f(x′)), spectrally normalized; policy term
     /// mean f(s, a_π).
@@ -156,6 +157,15 @@ pub struct ParpiConfig {
     pub disc_lr: f64,
     /// Weight of the gradient penalty (`wd-gp`).
     pub gp_weight: f64,
+    /// The norm the gradient penalty pulls ‖∇_â f‖ to (`wd-gp`): 1 is the spec's (WGAN-GP), 0
+    /// the zero-centered penalty of Mescheder et al. (2018), whose critic's slope shrinks with the
+    /// difference of the two laws. Either needs a weight far below the spec's 10 in ParPI: π and
+    /// the particles differ by a Langevin shift of O(η·K_L·∇Q/α), not a GAN's O(1), and at weight
+    /// 10 the penalty's noise steers the critic and the policy drifts to bang-bang actions
+    /// (`every_discrepancy_moves_the_policy_to_the_bandit_optimum`). On the gyroscope the
+    /// one-centered penalty at 0.1 still went bang-bang in one of three seeds; zero-centered at
+    /// 0.01 kept smooth voltages and learned fastest of the discrepancies (BENCHMARKS.md).
+    pub gp_center: f64,
     /// The behaviour-regularized offline variant (see the module documentation).
     pub offline: bool,
     pub bc_hidden: Vec<usize>,
@@ -176,6 +186,7 @@ impl Default for ParpiConfig {
             disc_hidden: vec![256, 256],
             disc_lr: 3e-4,
             gp_weight: 10.0,
+            gp_center: 1.0,
             offline: false,
             bc_hidden: vec![256, 256],
             bc_lr: 3e-4,
@@ -185,7 +196,7 @@ impl Default for ParpiConfig {
 }
 
 const PARPI_KEYS: &str = "critic (sac | sql), discrepancy (jsd | rkl | wd-sn | wd-gp | hinge), \
-langevin_steps, langevin_step (eta), sql_samples, disc_hidden, disc_lr, gp_weight, offline, \
+langevin_steps, langevin_step (eta), sql_samples, disc_hidden, disc_lr, gp_weight, gp_center, offline, \
 bc_hidden, bc_lr, bc_log_std_min; `hidden` and `lr` also set the discriminator's and π_β's";
 
 impl ParpiConfig {
@@ -200,6 +211,7 @@ impl ParpiConfig {
             "disc_hidden" => self.disc_hidden = parse_hidden(value)?,
             "disc_lr" => self.disc_lr = parse_f64(key, value)?,
             "gp_weight" => self.gp_weight = parse_f64(key, value)?,
+            "gp_center" => self.gp_center = parse_f64(key, value)?,
             "offline" => self.offline = parse_bool(key, value)?,
             "bc_hidden" => self.bc_hidden = parse_hidden(value)?,
             "bc_lr" => self.bc_lr = parse_f64(key, value)?,
@@ -246,6 +258,11 @@ impl ParpiConfig {
             self.gp_weight.is_finite() && self.gp_weight >= 0.0,
             "gp_weight must be ≥ 0, got {}",
             self.gp_weight
+        );
+        ensure!(
+            self.gp_center.is_finite() && self.gp_center >= 0.0,
+            "gp_center must be ≥ 0 (1: WGAN-GP, 0: zero-centered), got {}",
+            self.gp_center
         );
         ensure!(
             self.bc_log_std_min.is_finite() && self.bc_log_std_min < 2.0,
@@ -506,14 +523,14 @@ impl Discriminator {
     }
 
     /// One step of L_D (kind `kind`) on x_π against x′; `x_hat` (the interpolates) adds the
-    /// gradient penalty `gp_weight`·mean(‖∇_â f‖ − 1)².
+    /// gradient penalty `gp.weight`·mean(‖∇_â f‖ − `gp.center`)².
     pub fn step(
         &mut self,
         kind: Discrepancy,
         x_pi: &Tensor,
         x_p: &Tensor,
         x_hat: Option<&Tensor>,
-        gp_weight: f64,
+        gp: Penalty,
     ) -> Result<DiscStats> {
         self.power_iteration()?;
         let layers = self.layers(true)?;
@@ -525,8 +542,8 @@ impl Discriminator {
         let (base, estimate) = disc_loss(kind, &f_pi, &f_p)?;
         let (loss, penalty) = match x_hat {
             Some(xh) => {
-                let p = gradient_penalty(&layers, xh, self.act_start, self.act_dim)?;
-                let p = (p * gp_weight).ctx("weighted penalty")?;
+                let p = gradient_penalty(&layers, xh, self.act_start, self.act_dim, gp.center)?;
+                let p = (p * gp.weight).ctx("weighted penalty")?;
                 let value = scalar(&p)?;
                 ((base + p).ctx("L_D + penalty")?, value)
             }
@@ -636,12 +653,20 @@ pub fn disc_input_grad(layers: &[DiscLayer], masks: &[Tensor]) -> Result<Tensor>
     Ok(g)
 }
 
-/// mean(‖∇_â f(x̂)‖ − 1)² over the action columns `act_start..act_start + act_dim` of x̂.
+/// The gradient penalty's weight and the norm it pulls ‖∇_â f‖ to.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Penalty {
+    pub weight: f64,
+    pub center: f64,
+}
+
+/// mean(‖∇_â f(x̂)‖ − center)² over the action columns `act_start..act_start + act_dim` of x̂.
 pub fn gradient_penalty(
     layers: &[DiscLayer],
     x_hat: &Tensor,
     act_start: usize,
     act_dim: usize,
+    center: f64,
 ) -> Result<Tensor> {
     let (_, masks) = disc_forward(layers, x_hat)?;
     let g = disc_input_grad(layers, &masks)?;
@@ -650,7 +675,7 @@ pub fn gradient_penalty(
         .and_then(|g| g.sum(1))
         .and_then(|n| n.affine(1.0, SN_EPS))
         .and_then(|n| n.sqrt())
-        .and_then(|n| n.affine(1.0, -1.0))
+        .and_then(|n| n.affine(1.0, -center))
         .and_then(|n| n.sqr())
         .and_then(|n| n.mean_all())
         .ctx("gradient penalty")
@@ -899,6 +924,16 @@ impl Algorithm for Parpi {
                 .and_then(|g| g.mean_all())
                 .ctx("Q(a′) − Q(a_π)")?,
         )?;
+        // How far the chains carry the policy's samples, and how many end on the bounds: an
+        // unstable step (η·∇Q/α large against Q's curvature) shows as particles at |a| ≈ 1.
+        let particle_shift = scalar(&(&a_p - &a_pi)?.abs()?.mean_all().ctx("mean |a′ − a_π|")?)?;
+        let particle_saturation = scalar(
+            &a_p.abs()?
+                .ge(0.99)?
+                .to_dtype(a_p.dtype())?
+                .mean_all()
+                .ctx("share of |a′| ≥ 0.99")?,
+        )?;
         // 4. discriminator on x_π = (s, sg a_π) against x′ = (s, a′)
         let x_pi = Tensor::cat(&[&bt.s, &a_pi], 1).ctx("x_π")?;
         let x_p = Tensor::cat(&[&bt.s, &a_p], 1).ctx("x′")?;
@@ -911,9 +946,16 @@ impl Algorithm for Parpi {
             }
             _ => None,
         };
-        let d = self
-            .disc
-            .step(c.discrepancy, &x_pi, &x_p, x_hat.as_ref(), c.gp_weight)?;
+        let d = self.disc.step(
+            c.discrepancy,
+            &x_pi,
+            &x_p,
+            x_hat.as_ref(),
+            Penalty {
+                weight: c.gp_weight,
+                center: c.gp_center,
+            },
+        )?;
         // 5. policy: L_π = α·mean log π(a_π|s) + L_adv (gradient through f_ω into a_π)
         let adv = self.disc.policy_term(
             c.discrepancy,
@@ -940,6 +982,8 @@ impl Algorithm for Parpi {
             ("parpi/grad_penalty".into(), d.penalty),
             ("parpi/adv_loss".into(), adv_value),
             ("parpi/particle_q_gain".into(), q_gain),
+            ("parpi/particle_shift".into(), particle_shift),
+            ("parpi/particle_saturation".into(), particle_saturation),
             (
                 "train/nonfinite_grads".into(),
                 (skip_q as u8 + skip_pi as u8) as f64,
@@ -1256,30 +1300,34 @@ mod tests {
             };
             let fd = fd_grad(&vec_f64(&x), 1e-6, &mut |p| fx(p, &layers));
             assert_close(&g, &fd, 1e-7, "∇_x f");
-            // The penalty's weight gradient.
-            let penalty = gradient_penalty(&d.layers(true).unwrap(), &x, 2, 2).unwrap();
-            let gw = flat_grads(d.store(), &penalty);
-            assert!(
-                gw.iter().any(|v| v.abs() > 1e-3),
-                "the penalty moves the weights"
-            );
-            let base = flat(d.store());
-            let xs = vec_f64(&x);
-            let fd = fd_grad(&base, 1e-5, &mut |p| {
-                set_flat(d.store(), p);
-                let layers = d.layers(false).unwrap();
-                // ∇_a f by differences of f, row by row (f sums rows, rows are independent).
-                let gx = fd_grad(&xs, 1e-5, &mut |q| fx(q, &layers));
-                (0..6)
-                    .map(|r| {
-                        ((gx[4 * r + 2].powi(2) + gx[4 * r + 3].powi(2) + SN_EPS).sqrt() - 1.0)
-                            .powi(2)
-                    })
-                    .sum::<f64>()
-                    / 6.0
-            });
-            set_flat(d.store(), &base);
-            assert_close(&gw, &fd, 1e-5, &format!("∂ penalty / ∂ω (sn {sn})"));
+            // The penalty's weight gradient, one- and zero-centered.
+            for center in [1.0, 0.0] {
+                let penalty = gradient_penalty(&d.layers(true).unwrap(), &x, 2, 2, center).unwrap();
+                let gw = flat_grads(d.store(), &penalty);
+                assert!(
+                    gw.iter().any(|v| v.abs() > 1e-3),
+                    "the penalty moves the weights"
+                );
+                let base = flat(d.store());
+                let xs = vec_f64(&x);
+                let fd = fd_grad(&base, 1e-5, &mut |p| {
+                    set_flat(d.store(), p);
+                    let layers = d.layers(false).unwrap();
+                    // ∇_a f by differences of f, row by row (f sums rows, rows are independent).
+                    let gx = fd_grad(&xs, 1e-5, &mut |q| fx(q, &layers));
+                    (0..6)
+                        .map(|r| {
+                            ((gx[4 * r + 2].powi(2) + gx[4 * r + 3].powi(2) + SN_EPS).sqrt()
+                                - center)
+                                .powi(2)
+                        })
+                        .sum::<f64>()
+                        / 6.0
+                });
+                set_flat(d.store(), &base);
+                let what = format!("∂ penalty / ∂ω (sn {sn}, center {center})");
+                assert_close(&gw, &fd, 1e-5, &what);
+            }
         }
     }
 
@@ -1313,7 +1361,11 @@ mod tests {
                 let t = Tensor::cat(&[&t, &t], 1).unwrap();
                 ((&x_p * &t).unwrap() + (&x_pi * t.affine(-1.0, 1.0).unwrap()).unwrap()).unwrap()
             });
-            d.step(kind, &x_pi, &x_p, x_hat.as_ref(), 10.0).unwrap();
+            let gp = Penalty {
+                weight: 10.0,
+                center: 1.0,
+            };
+            d.step(kind, &x_pi, &x_p, x_hat.as_ref(), gp).unwrap();
         }
         let n = 20_000;
         let f_pi = d.values(&gauss_inputs(n, 0.0, &mut rng)).unwrap();
@@ -1480,6 +1532,63 @@ mod tests {
         assert!(b.load(dir.path()).is_err());
     }
 
+    /// ParPI's fixed point on a one-state bandit with r = −½ c ‖a − m‖²: the target
+    /// exp(Q/α) is (nearly) N(m, α/c) in action space, so with α fixed every discrepancy should
+    /// bring the policy's mean action to m and its spread near √(α/c) (the 5-step chain's own
+    /// stationary spread is ≈ 0.08 here). The gradient penalty runs one-centered at weight 0.1
+    /// and zero-centered at weight 0.01 (zero-centered at 0.1 the critic's slope is too small
+    /// against the entropy term: σ_u 0.34). At the spec's weight 10 (a GAN's, where the two laws differ by O(1); here
+    /// they differ by a Langevin shift of O(η·K_L·∇Q/α) ≈ 10⁻²) the penalty's noise steers the
+    /// critic, and on this bandit the policy drifted to a mean action of (0.23, −0.97) with
+    /// σ_u 0.52 — the bang-bang policy the gyroscope runs showed.
+    #[test]
+    fn every_discrepancy_moves_the_policy_to_the_bandit_optimum() {
+        let m = [0.3, -0.2];
+        let (c_reward, alpha) = (10.0, 0.05);
+        for (disc, gp_center, gp_weight) in [
+            (Discrepancy::Jsd, 1.0, 10.0),
+            (Discrepancy::Rkl, 1.0, 10.0),
+            (Discrepancy::WdSn, 1.0, 10.0),
+            (Discrepancy::Hinge, 1.0, 10.0),
+            (Discrepancy::WdGp, 1.0, 0.1),
+            (Discrepancy::WdGp, 0.0, 0.01),
+        ] {
+            let mut c = small(CriticKind::Sac, disc, false);
+            c.gp_center = gp_center;
+            c.gp_weight = gp_weight;
+            c.sac.obs_dim = 1;
+            c.sac.init_alpha = alpha;
+            c.sac.auto_alpha = false;
+            c.sac.actor_hidden = vec![32, 32];
+            c.sac.critic_hidden = vec![32, 32];
+            c.disc_hidden = vec![32, 32];
+            let mut rng = seeded(21);
+            let mut p = Parpi::new(c, &mut rng).unwrap();
+            for _ in 0..3000 {
+                p.update(&bandit_batch(128, &m, c_reward, &mut rng), &mut rng)
+                    .unwrap();
+            }
+            let s = Tensor::zeros((1, 1), DType::F32, &Device::Cpu).unwrap();
+            let policy = p.core().policy();
+            let (mu, log_std) = policy.dist(&policy.mlp().detached(), &s).unwrap();
+            let mean = vec_f64(&mu.tanh().unwrap());
+            let std_u = vec_f64(&log_std.exp().unwrap());
+            let what = match disc {
+                Discrepancy::WdGp => format!("ParPI {disc:?} ({gp_weight}·(‖∇f‖ − {gp_center})²)"),
+                _ => format!("ParPI {disc:?}"),
+            };
+            eprintln!(
+                "{what} bandit: mean action {mean:.3?} (optimum {m:?}), σ_u {std_u:.3?} (target ≈ {:.3})",
+                (alpha / c_reward).sqrt()
+            );
+            for ((got, want), spread) in mean.iter().zip(m).zip(&std_u) {
+                // A 32×2 ReLU critic's peak sits a few hundredths off the true one.
+                assert!((got - want).abs() < 0.1, "{what}: mean action {mean:?}");
+                assert!(*spread < 0.3, "{what}: σ_u {std_u:?}");
+            }
+        }
+    }
+
     /// Every variant runs, reports the spec's telemetry, and its Langevin particles improve on
     /// the policy's samples under Q (online, on a learned bandit critic).
     #[test]
@@ -1500,6 +1609,8 @@ mod tests {
             for k in [
                 "parpi/disc_loss",
                 "parpi/particle_q_gain",
+                "parpi/particle_shift",
+                "parpi/particle_saturation",
                 "alpha",
                 "train/critic_loss",
                 "train/actor_loss",
