@@ -67,22 +67,23 @@ fn run_label(run: &RunFile) -> String {
         }
         "parpi" => {
             let default = gyro_learner::algos::parpi::ParpiConfig::default();
-            let number = |key: &str| cfg.get(key).and_then(|v| v.as_f64());
+            // A setting's value where it differs from the spec's default.
+            let changed = |key: &str, default: f64| {
+                cfg.get(key)
+                    .and_then(|v| v.as_f64())
+                    .filter(|v| *v != default)
+            };
             label = format!("{label}-{}", text("discrepancy"));
             if text("discrepancy") == "wd-gp" {
-                // The penalty's centre and weight, where they differ from the spec's 1 and 10.
-                match number("gp_center") {
-                    Some(c) if c != default.gp_center => label.push_str(&format!("{c}")),
-                    _ => {}
+                if let Some(c) = changed("gp_center", default.gp_center) {
+                    label.push_str(&format!("{c}"));
                 }
-                match number("gp_weight") {
-                    Some(w) if w != default.gp_weight => label.push_str(&format!("@{w}")),
-                    _ => {}
+                if let Some(w) = changed("gp_weight", default.gp_weight) {
+                    label.push_str(&format!("@{w}"));
                 }
             }
-            match number("langevin_step") {
-                Some(eta) if eta != default.langevin_step => label.push_str(&format!(" η={eta}")),
-                _ => {}
+            if let Some(eta) = changed("langevin_step", default.langevin_step) {
+                label.push_str(&format!(" η={eta}"));
             }
             if text("critic") == "sql" {
                 label.push_str("-sql");

@@ -238,6 +238,14 @@ impl ParpiConfig {
         self.validate()
     }
 
+    /// The gradient penalty of `wd-gp`.
+    pub fn penalty(&self) -> Penalty {
+        Penalty {
+            weight: self.gp_weight,
+            center: self.gp_center,
+        }
+    }
+
     pub fn validate(&self) -> Result<()> {
         self.sac.validate()?;
         ensure!(self.langevin_steps >= 1, "langevin_steps must be ≥ 1");
@@ -946,16 +954,9 @@ impl Algorithm for Parpi {
             }
             _ => None,
         };
-        let d = self.disc.step(
-            c.discrepancy,
-            &x_pi,
-            &x_p,
-            x_hat.as_ref(),
-            Penalty {
-                weight: c.gp_weight,
-                center: c.gp_center,
-            },
-        )?;
+        let d = self
+            .disc
+            .step(c.discrepancy, &x_pi, &x_p, x_hat.as_ref(), c.penalty())?;
         // 5. policy: L_π = α·mean log π(a_π|s) + L_adv (gradient through f_ω into a_π)
         let adv = self.disc.policy_term(
             c.discrepancy,
@@ -1537,10 +1538,10 @@ mod tests {
     /// bring the policy's mean action to m and its spread near √(α/c) (the 5-step chain's own
     /// stationary spread is ≈ 0.08 here). The gradient penalty runs one-centered at weight 0.1
     /// and zero-centered at weight 0.01 (zero-centered at 0.1 the critic's slope is too small
-    /// against the entropy term: σ_u 0.34). At the spec's weight 10 (a GAN's, where the two laws differ by O(1); here
-    /// they differ by a Langevin shift of O(η·K_L·∇Q/α) ≈ 10⁻²) the penalty's noise steers the
-    /// critic, and on this bandit the policy drifted to a mean action of (0.23, −0.97) with
-    /// σ_u 0.52 — the bang-bang policy the gyroscope runs showed.
+    /// against the entropy term: σ_u 0.34). At the spec's weight 10 (a GAN's, where the two laws
+    /// differ by O(1); here they differ by a Langevin shift of O(η·K_L·∇Q/α) ≈ 10⁻²) the
+    /// penalty's noise steers the critic, and on this bandit the policy drifted to a mean action
+    /// of (0.23, −0.97) with σ_u 0.52 — the bang-bang policy the gyroscope runs showed.
     #[test]
     fn every_discrepancy_moves_the_policy_to_the_bandit_optimum() {
         let m = [0.3, -0.2];
