@@ -17,6 +17,8 @@
 #     ParpiConfig::gp_center)
 #   PARPI_RANDOMIZED=wd-sn  OFFLINE_STEPS=3000  PRETRAIN=1000 (TRQAM)  OFFLINE_HIDDEN=128x2
 #   DATASETS="fl-noisy mixed"  EPISODES=1000  JOBS=2 (runs at once, one thread each)
+#   OBSERVATION=errors (what every agent's networks see: the tracking errors, the default; raw:
+#     the simulator's observation, as the report's agents saw it — BENCHMARKS.md's earlier tables)
 #   BIN=path/to/gyro-server (skips the build; default: build and use target/release)
 # A run directory with a report.json is kept (rerunning resumes the comparison); wall time is
 # printed at the end.
@@ -36,6 +38,7 @@ OFFLINE_HIDDEN=${OFFLINE_HIDDEN:-128x2}
 DATASETS=${DATASETS:-"fl-noisy mixed"}
 EPISODES=${EPISODES:-1000}
 JOBS=${JOBS:-2}
+OBSERVATION=${OBSERVATION:-errors}
 export RAYON_NUM_THREADS=1
 start=$(date +%s)
 if [ -n "${BIN:-}" ]; then
@@ -50,7 +53,7 @@ batched=$(( ENV_STEPS / ENVS ))
 updates=$(( batched * UPDATES_PER_STEP ))
 eval_every=$(( updates / 6 ))
 online=(--offline-steps 0 --online-steps "$batched"
-        --set num_envs="$ENVS" updates_per_step="$UPDATES_PER_STEP" warmup_steps=$(( 5000 / ENVS ))
+        --set observation="$OBSERVATION" num_envs="$ENVS" updates_per_step="$UPDATES_PER_STEP" warmup_steps=$(( 5000 / ENVS ))
         eval_every="$eval_every" eval_trials=50 final_eval_trials=200 checkpoint_every=0 log_every=500)
 
 # The `--set` arguments of a DISCREPANCIES entry (wd-gp[C][@W] carries the penalty's C and W).
@@ -65,31 +68,8 @@ parpi_set() {
   esac
 }
 
-# One run: `run DIR train-arguments…`; skipped when DIR already holds a finished run.
-run() {
-  local dir=$1; shift
-  if [ -f "$dir/report.json" ]; then return 0; fi
-  local t0; t0=$(date +%s)
-  if "$bin" train --out "$dir" "$@" > "$dir.log" 2>&1; then
-    echo "$(basename "$dir"): $(( $(date +%s) - t0 )) s"
-  else
-    echo "run $dir failed, see $dir.log" >&2
-    return 1
-  fi
-}
-# Runs the queued commands JOBS at a time; fails if any run failed.
-queue=()
-enqueue() { queue+=("$(printf '%q ' "$@")"); }
-drain() {
-  local failed=0 pids=()
-  for cmd in "${queue[@]}"; do
-    while [ "$(jobs -rp | wc -l)" -ge "$JOBS" ]; do wait -n || failed=1; done
-    eval "run $cmd" &
-  done
-  while [ "$(jobs -rp | wc -l)" -gt 0 ]; do wait -n || failed=1; done
-  queue=()
-  [ "$failed" = 0 ] || { echo "some runs failed" >&2; exit 1; }
-}
+# shellcheck source=scripts/lib/queue.sh
+source scripts/lib/queue.sh
 
 # Phase 1: nominal model, online from scratch.
 nominal=()
@@ -133,7 +113,7 @@ for name in $DATASETS; do
   [ -f "$data" ] || "$bin" dataset --preset "$name" --episodes "$EPISODES" --seed 1000 -o "$data" > /dev/null
 done
 offline_common=(--offline-steps "$OFFLINE_STEPS" --online-steps 0
-                --set eval_every=$(( OFFLINE_STEPS / 3 )) eval_trials=50 final_eval_trials=200
+                --set observation="$OBSERVATION" eval_every=$(( OFFLINE_STEPS / 3 )) eval_trials=50 final_eval_trials=200
                 checkpoint_every=0 log_every=250)
 for name in $DATASETS; do
   runs=()

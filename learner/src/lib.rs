@@ -15,6 +15,7 @@
 //! | [`replay`] | [`ReplayBuffer`]: ring buffer, seeded uniform minibatches, exact save/restore |
 //! | [`dataset`] | [`Dataset`]: the offline safetensors format, validated loading, atomic writes |
 //! | [`actors`] | remote actors: the online phase's experience source ([`actors::ActorMode`]) and the hook the loop serves them through |
+//! | [`features`] | observation features the networks see (`raw`, or the tracking `errors`) and the wrapper that applies them |
 //! | [`algo`] | the [`algo::Algorithm`] trait the training loop drives, and its evaluation adapter |
 //! | [`algos`] | the algorithms, one file each (BC, QAM, TRQAM, …) |
 //! | [`train`] | the shared training loop: offline and online phases, evaluation, metric events, exact checkpoints |
@@ -34,6 +35,7 @@ pub mod datagen;
 pub mod dataset;
 pub mod env;
 pub mod error;
+pub mod features;
 pub mod flow;
 pub mod gemm;
 mod io;

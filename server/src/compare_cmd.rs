@@ -100,6 +100,14 @@ fn run_label(run: &RunFile) -> String {
         }
         _ => {}
     }
+    // Only the non-default features are named; a run.json without the key is a raw run.
+    let features = cfg
+        .get(crate::train_cmd::OBSERVATION_KEY)
+        .and_then(|v| v.as_str())
+        .unwrap_or("raw");
+    if features != gyro_learner::features::Observation::default().name() {
+        label.push_str(&format!(" obs={features}"));
+    }
     let randomization = run.train.env.randomization;
     if randomization != gyro_sim::config::Randomization::None {
         label = format!("{label} [{}]", randomization.name());
@@ -491,6 +499,11 @@ mod tests {
             "trqam-external"
         );
         assert_eq!(label_of("trqam", &[("hidden", "32x2")], none), "trqam");
+        assert_eq!(label_of("sac", &[("observation", "errors")], none), "sac");
+        assert_eq!(
+            label_of("sac", &[("observation", "raw")], none),
+            "sac obs=raw"
+        );
         assert_eq!(
             label_of("td3", &[("preset", "report")], Randomization::Report),
             "td3-report [report]"

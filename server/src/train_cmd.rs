@@ -21,6 +21,7 @@ use gyro_learner::algos::{
 };
 use gyro_learner::datagen;
 use gyro_learner::env::LocalEnv;
+use gyro_learner::features::{Encoded, Observation};
 use gyro_learner::rng::seeded;
 use gyro_learner::tensorboard::TensorBoardSink;
 use gyro_learner::train::{latest_checkpoint, JsonlSink, TeeSink, TrainConfig, Trainer};
@@ -28,6 +29,11 @@ use gyro_learner::Dataset;
 use gyro_sim::Scenario;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
+
+/// The setting every algorithm accepts: which observation features its networks see (`errors`,
+/// the default, see `gyro_learner::features`; `raw`, the simulator's observation). `run.json`
+/// records it beside the algorithm's configuration; a run.json without it is a raw run.
+pub const OBSERVATION_KEY: &str = "observation";
 
 /// Algorithms `train` can run in this version.
 pub const ALGORITHMS: &str = "bc, qam, trqam, fql, sac, td3, parpi";
@@ -58,7 +64,9 @@ pub struct TrainArgs {
     pub out: PathBuf,
     /// Settings as key=value: loop keys (batch_size, num_envs, warmup_steps, updates_per_step,
     /// replay_capacity, eval_every, eval_trials, final_eval_trials, checkpoint_every, log_every)
-    /// and the algorithm's keys (bc: lr, grad_clip, hidden, flow_steps).
+    /// `observation` (errors, the default: the tracking errors' cosines and sines in place of the
+    /// angles and references; raw: the simulator's observation — any algorithm) and the algorithm's keys
+    /// (bc: lr, grad_clip, hidden, flow_steps).
     #[arg(long = "set", value_name = "KEY=VALUE", num_args = 1..)]
     pub settings: Vec<String>,
     /// Run the online phase on remote simulator servers (`gyro-server sim`) instead of in
@@ -127,15 +135,26 @@ pub fn build_algorithm(
     seed: u64,
 ) -> anyhow::Result<(Box<dyn Algorithm>, serde_json::Value)> {
     let mut rng = seeded(seed ^ 0xA160_0000);
+    // `observation` belongs to no algorithm's config: it wraps whichever is built.
+    let mut observation = Observation::default();
+    for (k, v) in settings {
+        if k == OBSERVATION_KEY {
+            observation = Observation::parse(v)?;
+        }
+    }
+    let settings = settings.iter().filter(|(k, _)| k != OBSERVATION_KEY);
     macro_rules! build {
         ($config:ty, $algo:ty) => {{
             let mut cfg = <$config>::default();
             for (k, v) in settings {
                 cfg.set(k, v)?;
             }
-            let json = serde_json::to_value(&cfg)?;
+            let mut json = serde_json::to_value(&cfg)?;
+            if let Some(fields) = json.as_object_mut() {
+                fields.insert(OBSERVATION_KEY.into(), observation.name().into());
+            }
             let algo: Box<dyn Algorithm> = Box::new(<$algo>::new(cfg, &mut rng)?);
-            Ok((algo, json))
+            Ok((Encoded::wrap(algo, observation), json))
         }};
     }
     match name {
@@ -156,9 +175,19 @@ fn algorithm_from_json(
     config: &serde_json::Value,
 ) -> anyhow::Result<Box<dyn Algorithm>> {
     let mut rng = seeded(0);
+    let mut config = config.clone();
+    let observation = match config
+        .as_object_mut()
+        .and_then(|fields| fields.remove(OBSERVATION_KEY))
+    {
+        Some(serde_json::Value::String(name)) => Observation::parse(&name)?,
+        Some(other) => bail!("run.json: `{OBSERVATION_KEY}` is {other}, not a name"),
+        // Runs recorded before the setting existed saw the simulator's observation.
+        None => Observation::Raw,
+    };
     let json = config.to_string();
-    Ok(match name {
-        "bc" => Box::new(Bc::new(serde_json::from_value(config.clone())?, &mut rng)?),
+    let algo: Box<dyn Algorithm> = match name {
+        "bc" => Box::new(Bc::new(serde_json::from_value(config)?, &mut rng)?),
         "qam" => Box::new(Qam::new(config_from_json(&json)?, &mut rng)?),
         "trqam" => Box::new(Trqam::new(config_from_json(&json)?, &mut rng)?),
         "fql" => Box::new(Fql::new(config_from_json(&json)?, &mut rng)?),
@@ -166,7 +195,8 @@ fn algorithm_from_json(
         "td3" => Box::new(Td3::new(config_from_json(&json)?, &mut rng)?),
         "parpi" => Box::new(Parpi::new(config_from_json(&json)?, &mut rng)?),
         other => bail!("run.json names algorithm `{other}`, which this version cannot load (available: {ALGORITHMS})"),
-    })
+    };
+    Ok(Encoded::wrap(algo, observation))
 }
 
 /// Rebuilds the algorithm a run directory describes and loads its latest checkpoint.
@@ -355,4 +385,61 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     print!("{}", report.to_table(&title));
     println!("run directory: {}", args.out.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn settings(pairs: &[(&str, &str)]) -> Vec<(String, String)> {
+        pairs
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect()
+    }
+
+    #[test]
+    fn the_observation_setting_is_recorded_and_restored() {
+        let raw = settings(&[("hidden", "16x2"), ("observation", "raw")]);
+        assert_eq!(
+            build_algorithm("sac", &raw, 0).unwrap().1[OBSERVATION_KEY],
+            "raw"
+        );
+
+        let (mut built, json) =
+            build_algorithm("sac", &settings(&[("hidden", "16x2")]), 0).unwrap();
+        assert_eq!(json[OBSERVATION_KEY], "errors");
+        let mut restored = algorithm_from_json("sac", &json).unwrap();
+        // Same weights (saved and loaded) and the same encoding: the same actions.
+        let dir = tempfile::tempdir().unwrap();
+        built.save(dir.path()).unwrap();
+        restored.load(dir.path()).unwrap();
+        let obs = [1.0f32, 0.0, 0.1, 0.8, 0.6, -0.2, 0.5, -0.25, 0.3];
+        let act = |algo: &mut Box<dyn Algorithm>| {
+            let mut a = [0.0f32; 2];
+            algo.act(&obs, &mut a, &mut seeded(3), false).unwrap();
+            a
+        };
+        assert_eq!(act(&mut built), act(&mut restored));
+        // Without the key (a run from before the setting) the same weights see the raw
+        // observation and act otherwise.
+        let mut plain_json = json.clone();
+        plain_json.as_object_mut().unwrap().remove(OBSERVATION_KEY);
+        let mut plain = algorithm_from_json("sac", &plain_json).unwrap();
+        plain.load(dir.path()).unwrap();
+        assert_ne!(act(&mut built), act(&mut plain));
+    }
+
+    #[test]
+    fn a_bad_observation_setting_is_an_error() {
+        let err = build_algorithm("td3", &settings(&[("observation", "angles")]), 0)
+            .err()
+            .unwrap();
+        assert!(format!("{err:#}").contains("raw, errors"), "{err:#}");
+        let mut json = build_algorithm("td3", &[], 0).unwrap().1;
+        json.as_object_mut()
+            .unwrap()
+            .insert(OBSERVATION_KEY.into(), 3.into());
+        assert!(algorithm_from_json("td3", &json).is_err());
+    }
 }

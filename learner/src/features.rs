@@ -1,0 +1,303 @@
+//! Observation features: what an agent computes from the simulator's 9-D observation before its
+//! networks see it.
+//!
+//! The simulator observes `[cos θ, sin θ, θ̇, cos φ, sin φ, φ̇, θ_ref/π, φ_ref/π, ω]`
+//! (spec/gyroscope.md §4). To act, a controller needs the tracking errors e = wrap(x − x_ref);
+//! from that observation a network has to learn them as `cos θ·cos(π·o₆) + …`, a product of an
+//! observed cosine with a cosine it must first build from a linear input. [`Observation::Errors`]
+//! hands it the errors' cosines and sines instead, computed exactly from the observation (no
+//! information added, none lost: θ itself does not enter the dynamics or the reward, and φ_ref is
+//! recovered from φ and e_φ):
+//!
+//! `[cos e_θ, sin e_θ, θ̇, cos φ, sin φ, φ̇, cos e_φ, sin e_φ, ω]`, still 9-D and in [−1, 1].
+//!
+//! [`Encoded`] wraps any [`Algorithm`] so that every observation it receives — minibatches,
+//! acting, evaluation, remote actors — is encoded first, while the replay buffer, datasets and
+//! the wire keep the simulator's observation (the environment stays as the spec defines it; the
+//! encoding is the agent's).
+
+use std::path::Path;
+
+use candle_core::{DType, Tensor};
+use gyro_sim::OBS_DIM;
+use serde::{Deserialize, Serialize};
+
+use crate::algo::{Algorithm, Metric};
+use crate::error::{invalid, Context, Result};
+use crate::replay::Batch;
+use crate::rng::RunRng;
+
+/// Which features an agent's networks see.
+///
+/// The default is [`Observation::Errors`]: on the gyroscope it is the difference between not
+/// learning the task in 300 k environment steps and learning it in 100 k (BENCHMARKS.md,
+/// "Observation features").
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Observation {
+    /// The simulator's observation as it is (spec/gyroscope.md §4), as the report's agents saw it.
+    Raw,
+    /// The tracking errors' cosines and sines in place of the angles' and the references.
+    #[default]
+    Errors,
+}
+
+impl Observation {
+    pub const NAMES: &'static str = "raw, errors";
+
+    pub fn parse(value: &str) -> Result<Observation> {
+        match value {
+            "raw" => Ok(Observation::Raw),
+            "errors" => Ok(Observation::Errors),
+            other => Err(invalid(format!(
+                "observation `{other}` is not one of {}",
+                Observation::NAMES
+            ))),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Observation::Raw => "raw",
+            Observation::Errors => "errors",
+        }
+    }
+
+    /// Encodes N observations (N × 9, row-major) in place.
+    pub fn encode_in_place(self, observations: &mut [f32]) -> Result<()> {
+        if observations.len() % OBS_DIM != 0 {
+            return Err(invalid(format!(
+                "{} observation values are not a whole number of {OBS_DIM}-D rows",
+                observations.len()
+            )));
+        }
+        if self == Observation::Raw {
+            return Ok(());
+        }
+        for row in observations.chunks_exact_mut(OBS_DIM) {
+            let (cos_t, sin_t) = (row[0] as f64, row[1] as f64);
+            let (cos_p, sin_p) = (row[3] as f64, row[4] as f64);
+            let (sin_tr, cos_tr) = (std::f64::consts::PI * row[6] as f64).sin_cos();
+            let (sin_pr, cos_pr) = (std::f64::consts::PI * row[7] as f64).sin_cos();
+            // cos(x − r) = cos x cos r + sin x sin r;  sin(x − r) = sin x cos r − cos x sin r.
+            row[0] = (cos_t * cos_tr + sin_t * sin_tr) as f32;
+            row[1] = (sin_t * cos_tr - cos_t * sin_tr) as f32;
+            row[6] = (cos_p * cos_pr + sin_p * sin_pr) as f32;
+            row[7] = (sin_p * cos_pr - cos_p * sin_pr) as f32;
+        }
+        Ok(())
+    }
+
+    /// The encoded copy of an `[N, 9]` observation tensor (same dtype and device).
+    pub fn encode_tensor(self, observations: &Tensor) -> Result<Tensor> {
+        if self == Observation::Raw {
+            return Ok(observations.clone());
+        }
+        let dtype = observations.dtype();
+        let mut values: Vec<f32> = observations
+            .to_dtype(DType::F32)
+            .and_then(|t| t.flatten_all())
+            .and_then(|t| t.to_vec1())
+            .ctx("observations to encode")?;
+        self.encode_in_place(&mut values)?;
+        Tensor::from_vec(values, observations.shape(), observations.device())
+            .and_then(|t| t.to_dtype(dtype))
+            .ctx("encoded observations")
+    }
+
+    fn encode_batch(self, batch: &Batch) -> Result<Batch> {
+        Ok(Batch {
+            observations: self.encode_tensor(&batch.observations)?,
+            next_observations: self.encode_tensor(&batch.next_observations)?,
+            ..batch.clone()
+        })
+    }
+}
+
+/// An algorithm whose networks see [`Observation`] features instead of the raw observation.
+pub struct Encoded {
+    inner: Box<dyn Algorithm>,
+    observation: Observation,
+}
+
+impl Encoded {
+    /// Wraps `inner`; with [`Observation::Raw`] prefer the algorithm itself (this works too).
+    pub fn new(inner: Box<dyn Algorithm>, observation: Observation) -> Encoded {
+        Encoded { inner, observation }
+    }
+
+    /// `inner` wrapped when `observation` is not raw, `inner` itself otherwise.
+    pub fn wrap(inner: Box<dyn Algorithm>, observation: Observation) -> Box<dyn Algorithm> {
+        match observation {
+            Observation::Raw => inner,
+            _ => Box::new(Encoded::new(inner, observation)),
+        }
+    }
+}
+
+impl Algorithm for Encoded {
+    fn name(&self) -> &'static str {
+        self.inner.name()
+    }
+
+    fn update(&mut self, batch: &Batch, rng: &mut RunRng) -> Result<Vec<Metric>> {
+        let encoded = self.observation.encode_batch(batch)?;
+        self.inner.update(&encoded, rng)
+    }
+
+    fn act(
+        &mut self,
+        observations: &[f32],
+        actions: &mut [f32],
+        rng: &mut RunRng,
+        explore: bool,
+    ) -> Result<()> {
+        let mut encoded = observations.to_vec();
+        self.observation.encode_in_place(&mut encoded)?;
+        self.inner.act(&encoded, actions, rng, explore)
+    }
+
+    fn pretrain_step(&mut self, batch: &Batch, rng: &mut RunRng) -> Result<Option<Vec<Metric>>> {
+        let encoded = self.observation.encode_batch(batch)?;
+        self.inner.pretrain_step(&encoded, rng)
+    }
+
+    fn finish_pretraining(&mut self) -> Result<()> {
+        self.inner.finish_pretraining()
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        self.inner.save(dir)
+    }
+
+    fn load(&mut self, dir: &Path) -> Result<()> {
+        self.inner.load(dir)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+    use std::f64::consts::PI;
+
+    /// The simulator's observation of a state, written out from the spec (not the sim's code).
+    fn raw(theta: f64, phi: f64, theta_ref: f64, phi_ref: f64) -> [f32; OBS_DIM] {
+        [
+            theta.cos() as f32,
+            theta.sin() as f32,
+            0.25,
+            phi.cos() as f32,
+            phi.sin() as f32,
+            -0.5,
+            (theta_ref / PI) as f32,
+            (phi_ref / PI) as f32,
+            0.75,
+        ]
+    }
+
+    fn wrap(x: f64) -> f64 {
+        (x + PI).rem_euclid(2.0 * PI) - PI
+    }
+
+    #[test]
+    fn errors_are_the_wrapped_tracking_errors_and_the_rest_is_untouched() {
+        let cases = [
+            (0.3, -0.2, 0.1, 0.4),
+            (3.0, 2.9, -3.0, -2.9), // errors across the ±π seam
+            (-1.0, 0.5, -1.0, 0.5), // on the reference
+            (12.0, -7.5, 2.0, 3.1), // unwrapped state angles
+        ];
+        for (t, p, tr, pr) in cases {
+            let mut o = raw(t, p, tr, pr);
+            let before = o;
+            Observation::Errors.encode_in_place(&mut o).unwrap();
+            let (et, ep) = (wrap(t - tr), wrap(p - pr));
+            // Recover the errors from the features: the encoding must lose nothing.
+            let et_back = (o[1] as f64).atan2(o[0] as f64);
+            let ep_back = (o[7] as f64).atan2(o[6] as f64);
+            assert!((et_back - et).abs() < 2e-6, "e_θ {et_back} vs {et}");
+            assert!((ep_back - ep).abs() < 2e-6, "e_φ {ep_back} vs {ep}");
+            for i in [2, 3, 4, 5, 8] {
+                assert_eq!(o[i], before[i], "column {i} changed");
+            }
+        }
+    }
+
+    #[test]
+    fn raw_is_the_identity_and_the_tensor_path_matches_the_slice_path() {
+        let rows: Vec<f32> = [raw(0.3, -0.2, 0.1, 0.4), raw(3.0, 2.9, -3.0, -2.9)]
+            .concat()
+            .to_vec();
+        let mut same = rows.clone();
+        Observation::Raw.encode_in_place(&mut same).unwrap();
+        assert_eq!(same, rows);
+
+        let mut encoded = rows.clone();
+        Observation::Errors.encode_in_place(&mut encoded).unwrap();
+        let t = Tensor::from_slice(&rows, (2, OBS_DIM), &Device::Cpu).unwrap();
+        for dtype in [DType::F32, DType::F64] {
+            let e = Observation::Errors
+                .encode_tensor(&t.to_dtype(dtype).unwrap())
+                .unwrap();
+            assert_eq!(e.dtype(), dtype);
+            assert_eq!(e.dims(), &[2, OBS_DIM]);
+            let back: Vec<f32> = e
+                .to_dtype(DType::F32)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            assert_eq!(back, encoded);
+        }
+    }
+
+    /// The wrapper must be exactly "encode, then the inner algorithm": acting on raw observations
+    /// through it equals acting on encoded ones without it, and so does an update.
+    #[test]
+    fn the_wrapper_feeds_the_inner_algorithm_encoded_observations() {
+        use crate::algos::{Sac, SacConfig};
+        use crate::rng::seeded;
+        let build = || {
+            let mut cfg = SacConfig::default();
+            cfg.set("hidden", "16x2").unwrap();
+            Box::new(Sac::new(cfg, &mut seeded(7)).unwrap()) as Box<dyn Algorithm>
+        };
+        let mut wrapped = Encoded::wrap(build(), Observation::Errors);
+        let mut plain = build();
+        let rows: Vec<f32> = [raw(0.3, -0.2, 0.1, 0.4), raw(3.0, 2.9, -3.0, -2.9)].concat();
+        let mut encoded = rows.clone();
+        Observation::Errors.encode_in_place(&mut encoded).unwrap();
+
+        let act = |algo: &mut Box<dyn Algorithm>, obs: &[f32]| {
+            let mut a = vec![0.0f32; 4];
+            algo.act(obs, &mut a, &mut seeded(1), true).unwrap();
+            a
+        };
+        assert_eq!(act(&mut wrapped, &rows), act(&mut plain, &encoded));
+        assert_ne!(act(&mut plain, &rows), act(&mut plain, &encoded));
+
+        let t = |v: &[f32]| Tensor::from_slice(v, (2, OBS_DIM), &Device::Cpu).unwrap();
+        let batch = |obs: &[f32]| Batch {
+            observations: t(obs),
+            actions: Tensor::from_slice(&[0.1f32, -0.2, 0.3, 0.4], (2, 2), &Device::Cpu).unwrap(),
+            rewards: Tensor::from_slice(&[-1.0f32, -0.5], 2, &Device::Cpu).unwrap(),
+            next_observations: t(obs),
+            terminals: Tensor::zeros(2, DType::F32, &Device::Cpu).unwrap(),
+            truncations: Tensor::zeros(2, DType::F32, &Device::Cpu).unwrap(),
+        };
+        let m_wrapped = wrapped.update(&batch(&rows), &mut seeded(2)).unwrap();
+        let m_plain = plain.update(&batch(&encoded), &mut seeded(2)).unwrap();
+        assert_eq!(m_wrapped, m_plain);
+        assert_eq!(act(&mut wrapped, &rows), act(&mut plain, &encoded));
+    }
+
+    #[test]
+    fn bad_input_is_an_error() {
+        assert!(Observation::parse("angles").is_err());
+        assert_eq!(Observation::parse("errors").unwrap(), Observation::Errors);
+        let mut ragged = vec![0.0f32; OBS_DIM + 1];
+        assert!(Observation::Errors.encode_in_place(&mut ragged).is_err());
+    }
+}
