@@ -65,7 +65,7 @@ impl Observation {
 
     /// Encodes N observations (N × 9, row-major) in place.
     pub fn encode_in_place(self, observations: &mut [f32]) -> Result<()> {
-        if observations.len() % OBS_DIM != 0 {
+        if !observations.len().is_multiple_of(OBS_DIM) {
             return Err(invalid(format!(
                 "{} observation values are not a whole number of {OBS_DIM}-D rows",
                 observations.len()
