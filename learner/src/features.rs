@@ -121,16 +121,11 @@ pub struct Encoded {
 }
 
 impl Encoded {
-    /// Wraps `inner`; with [`Observation::Raw`] prefer the algorithm itself (this works too).
-    pub fn new(inner: Box<dyn Algorithm>, observation: Observation) -> Encoded {
-        Encoded { inner, observation }
-    }
-
     /// `inner` wrapped when `observation` is not raw, `inner` itself otherwise.
     pub fn wrap(inner: Box<dyn Algorithm>, observation: Observation) -> Box<dyn Algorithm> {
         match observation {
             Observation::Raw => inner,
-            _ => Box::new(Encoded::new(inner, observation)),
+            _ => Box::new(Encoded { inner, observation }),
         }
     }
 }

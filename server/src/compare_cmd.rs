@@ -100,13 +100,11 @@ fn run_label(run: &RunFile) -> String {
         }
         _ => {}
     }
-    // Only the non-default features are named; a run.json without the key is a raw run.
-    let features = cfg
-        .get(crate::train_cmd::OBSERVATION_KEY)
-        .and_then(|v| v.as_str())
-        .unwrap_or("raw");
-    if features != gyro_learner::features::Observation::default().name() {
-        label.push_str(&format!(" obs={features}"));
+    // Only the non-default features are named.
+    let features = crate::train_cmd::recorded_observation(cfg)
+        .unwrap_or(gyro_learner::features::Observation::Raw);
+    if features != gyro_learner::features::Observation::default() {
+        label.push_str(&format!(" obs={}", features.name()));
     }
     let randomization = run.train.env.randomization;
     if randomization != gyro_sim::config::Randomization::None {

@@ -175,16 +175,11 @@ fn algorithm_from_json(
     config: &serde_json::Value,
 ) -> anyhow::Result<Box<dyn Algorithm>> {
     let mut rng = seeded(0);
+    let observation = recorded_observation(config)?;
     let mut config = config.clone();
-    let observation = match config
-        .as_object_mut()
-        .and_then(|fields| fields.remove(OBSERVATION_KEY))
-    {
-        Some(serde_json::Value::String(name)) => Observation::parse(&name)?,
-        Some(other) => bail!("run.json: `{OBSERVATION_KEY}` is {other}, not a name"),
-        // Runs recorded before the setting existed saw the simulator's observation.
-        None => Observation::Raw,
-    };
+    if let Some(fields) = config.as_object_mut() {
+        fields.remove(OBSERVATION_KEY);
+    }
     let json = config.to_string();
     let algo: Box<dyn Algorithm> = match name {
         "bc" => Box::new(Bc::new(serde_json::from_value(config)?, &mut rng)?),
@@ -197,6 +192,16 @@ fn algorithm_from_json(
         other => bail!("run.json names algorithm `{other}`, which this version cannot load (available: {ALGORITHMS})"),
     };
     Ok(Encoded::wrap(algo, observation))
+}
+
+/// The observation features a run's recorded algorithm configuration names.
+pub fn recorded_observation(config: &serde_json::Value) -> anyhow::Result<Observation> {
+    match config.get(OBSERVATION_KEY) {
+        Some(serde_json::Value::String(name)) => Ok(Observation::parse(name)?),
+        Some(other) => bail!("run.json: `{OBSERVATION_KEY}` is {other}, not a name"),
+        // Runs recorded before the setting existed saw the simulator's observation.
+        None => Ok(Observation::Raw),
+    }
 }
 
 /// Rebuilds the algorithm a run directory describes and loads its latest checkpoint.
