@@ -26,33 +26,41 @@ pub struct UpArgs {
     pub duration: f64,
 }
 
-/// The default run: TRQAM when this build has it, else BC; fl-noisy data, a modest budget with
-/// frequent metrics and evaluations so the dashboard's curves start filling within a minute
-/// (TRQAM updates cost far more than BC's, hence its smaller budget).
+/// The default run: TRQAM when this build has it, else BC, on `fl-noisy` data — the budget of
+/// `scripts/flow_comparison.sh` (2 000 BC pretraining updates, 3 000 offline, 25 000 batched
+/// online steps of 4 environments; 64×2 networks), which reaches ≈ 95 % success in 7–8 min on one
+/// core here (BENCHMARKS.md), with frequent metrics and evaluations so the dashboard's curves
+/// start filling within a minute.
 pub fn default_spec() -> (RunSpec, Option<&'static str>) {
     let trqam = crate::train_cmd::build_algorithm("trqam", &[], 0).is_ok();
-    let (algo, offline, online, every, log, note) = if trqam {
-        ("trqam", 1_000, 500, "250", "10", None)
+    let mut settings: BTreeMap<String, String> = [
+        ("eval_every", "2500"),
+        ("eval_trials", "20"),
+        ("final_eval_trials", "100"),
+        ("checkpoint_every", "2500"),
+        ("log_every", "25"),
+        ("hidden", "64x2"),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v.to_string()))
+    .collect();
+    let (algo, offline, online, note) = if trqam {
+        for (k, v) in [
+            ("pretrain_steps", "2000"),
+            ("critic_hidden", "64x2"),
+            ("num_envs", "4"),
+        ] {
+            settings.insert(k.to_string(), v.to_string());
+        }
+        ("trqam", 3_000, 25_000, None)
     } else {
         (
             "bc",
             3_000,
             1_000,
-            "500",
-            "20",
             Some("TRQAM is not built into this server yet"),
         )
     };
-    let settings: BTreeMap<String, String> = [
-        ("eval_every", every),
-        ("eval_trials", "20"),
-        ("final_eval_trials", "50"),
-        ("checkpoint_every", every),
-        ("log_every", log),
-    ]
-    .into_iter()
-    .map(|(k, v)| (k.to_string(), v.to_string()))
-    .collect();
     (
         RunSpec {
             algo: algo.to_string(),
@@ -85,8 +93,13 @@ fn start_default_run(manager: &Manager) -> anyhow::Result<()> {
     let run = manager
         .start(&spec)
         .map_err(|e| anyhow::anyhow!("the default run was refused: {}", e.message()))?;
+    let pretraining = spec
+        .settings
+        .get("pretrain_steps")
+        .map(|n| format!("{n} pretraining + "))
+        .unwrap_or_default();
     println!(
-        "  default run: {} — {} on {}, {} offline + {} online steps{}",
+        "  default run: {} — {} on {}, {pretraining}{} offline + {} online steps{}",
         run.row.id,
         spec.algo,
         spec.dataset.as_deref().unwrap_or("no dataset"),
@@ -121,4 +134,26 @@ pub fn run(args: UpArgs) -> anyhow::Result<()> {
         };
         learner::serve_until(manager, token, grpc, http, stop).await
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_default_run_is_a_valid_spec_with_pretraining_and_small_networks() {
+        let (spec, note) = default_spec();
+        assert_eq!(spec.algo, "trqam", "{note:?}");
+        let plan = crate::learner::spec::plan(&spec, std::path::Path::new("/nonexistent"))
+            .expect("the default spec plans");
+        assert_eq!(plan.train.pretrain_steps, 2_000);
+        assert_eq!(
+            (plan.train.offline_steps, plan.train.online_steps),
+            (3_000, 25_000)
+        );
+        assert_eq!(plan.train.num_envs, 4);
+        let algo: BTreeMap<_, _> = plan.algo_settings.iter().cloned().collect();
+        assert_eq!(algo.get("hidden").map(String::as_str), Some("64x2"));
+        assert_eq!(algo.get("critic_hidden").map(String::as_str), Some("64x2"));
+    }
 }

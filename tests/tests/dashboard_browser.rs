@@ -139,6 +139,10 @@ async fn attr(c: &Client, css: &str, name: &str) -> Option<String> {
         .ok()?
 }
 
+async fn text(c: &Client, css: &str) -> Option<String> {
+    c.find(Locator::Css(css)).await.ok()?.text().await.ok()
+}
+
 async fn number(c: &Client, css: &str, name: &str) -> Option<u64> {
     attr(c, css, name).await?.parse().ok()
 }
@@ -197,21 +201,25 @@ async fn drive(c: &Client, url: &str) {
     let msg = c.find(Locator::Id("new-run-msg")).await.unwrap();
     assert_eq!(msg.text().await.unwrap(), format!("started {id}"));
     let row = format!("#runs tr[data-id='{id}']");
-    let cells = c
-        .find(Locator::Css(&row))
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    // The table re-renders every refresh, so an element found a moment ago may be stale:
+    // every read finds its element afresh and retries.
+    let cells = eventually(Duration::from_secs(20), "the run's row text", || async {
+        text(c, &row).await
+    })
+    .await;
     assert!(
         cells.contains("bc") && cells.contains("fl-noisy"),
         "{cells}"
     );
-    assert!(
-        !empty.is_displayed().await.unwrap(),
-        "the empty-table note is gone"
-    );
+    eventually(
+        Duration::from_secs(20),
+        "the empty-table note to go",
+        || async {
+            let note = c.find(Locator::Id("no-runs")).await.ok()?;
+            (!note.is_displayed().await.ok()?).then_some(())
+        },
+    )
+    .await;
 
     // The loss chart fills while the run trains (Server-Sent Events → canvas).
     let first = eventually(Duration::from_secs(60), "loss points", || async {
