@@ -15,11 +15,16 @@
 #     W·(‖∇f‖ − C)², default C = 1 and the spec's W = 10, which drives the policy to bang-bang
 #     actions; wd-gp0@0.01 is the zero-centered penalty at the weight ParPI needs, see
 #     ParpiConfig::gp_center)
-#   PARPI_RANDOMIZED=wd-sn  OFFLINE_STEPS=3000  PRETRAIN=1000 (TRQAM)  OFFLINE_HIDDEN=128x2
+#   PARPI_RANDOMIZED=wd-gp0@0.01 (the ParPI variant of phase 2)  BRAC_DISCREPANCY=wd-gp0@0.01
+#     (ParPI-BRAC's in phase 3: with the spec's wd-sn it stays at 0 % within 3 000 updates)
+#   OFFLINE_STEPS=3000  PRETRAIN=1000 (TRQAM)  OFFLINE_HIDDEN=128x2
 #   DATASETS="fl-noisy mixed"  EPISODES=1000  JOBS=2 (runs at once, one thread each)
 #   OBSERVATION=errors (what every agent's networks see: the tracking errors, the default; raw:
 #     the simulator's observation, as the report's agents saw it — BENCHMARKS.md's earlier tables)
 #   BIN=path/to/gyro-server (skips the build; default: build and use target/release)
+# At the default 60 k environment steps the online methods are still learning (with the error
+# features ParPI is at 8–40 % success at 50–75 k steps); BENCHMARKS.md's online tables use
+# ENV_STEPS=200000, which takes ≈ 3 h here (ParPI 8–13 min, SAC 6–7 min per run, two at a time).
 # A run directory with a report.json is kept (rerunning resumes the comparison); wall time is
 # printed at the end.
 set -euo pipefail
@@ -31,7 +36,8 @@ ENVS=${ENVS:-4}
 UPDATES_PER_STEP=${UPDATES_PER_STEP:-2}
 HIDDEN=${HIDDEN:-64x2}
 DISCREPANCIES=${DISCREPANCIES:-"jsd rkl wd-sn wd-gp wd-gp0@0.01 hinge"}
-PARPI_RANDOMIZED=${PARPI_RANDOMIZED:-wd-sn}
+PARPI_RANDOMIZED=${PARPI_RANDOMIZED:-wd-gp0@0.01}
+BRAC_DISCREPANCY=${BRAC_DISCREPANCY:-wd-gp0@0.01}
 OFFLINE_STEPS=${OFFLINE_STEPS:-3000}
 PRETRAIN=${PRETRAIN:-1000}
 OFFLINE_HIDDEN=${OFFLINE_HIDDEN:-128x2}
@@ -119,8 +125,9 @@ for name in $DATASETS; do
   runs=()
   for seed in $SEEDS; do
     d="$out/offline/$name/parpi-brac-s$seed"; runs+=("$d")
+    # shellcheck disable=SC2046
     enqueue "$d" --algo parpi --seed "$seed" --dataset "$out/offline/$name.safetensors" \
-      "${offline_common[@]}" hidden="$OFFLINE_HIDDEN" offline=true
+      "${offline_common[@]}" hidden="$OFFLINE_HIDDEN" offline=true $(parpi_set "$BRAC_DISCREPANCY")
     d="$out/offline/$name/trqam-s$seed"; runs+=("$d")
     enqueue "$d" --algo trqam --seed "$seed" --dataset "$out/offline/$name.safetensors" \
       --pretrain-steps "$PRETRAIN" "${offline_common[@]}" hidden="$OFFLINE_HIDDEN" \
