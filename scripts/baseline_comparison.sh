@@ -10,7 +10,8 @@
 # Usage: scripts/baseline_comparison.sh [OUT_DIR]          (default runs/baseline-comparison)
 # Budgets (environment variables, defaults sized to about an hour on 2 cores):
 #   SEEDS="0 1 2"  ENV_STEPS=60000 (per online run)  ENVS=4  UPDATES_PER_STEP=2
-#   HIDDEN=64x2 (SAC and ParPI; TD3-report keeps its 700-70-10)
+#   HIDDEN=64x2 (SAC and ParPI; TD3-report keeps its 700-70-10)  PARPI_HIDDEN=$HIDDEN (ParPI's
+#     own width: BENCHMARKS.md's fifth study runs jsd at 128x2)
 #   DISCREPANCIES="jsd rkl wd-sn wd-gp wd-gp0@0.01 hinge" (wd-gp[C][@W]: the gradient penalty
 #     W·(‖∇f‖ − C)², default C = 1 and the spec's W = 10, which drives the policy to bang-bang
 #     actions; wd-gp0@0.01 is the zero-centered penalty at the weight ParPI needs, see
@@ -22,6 +23,8 @@
 #   OBSERVATION=errors (what every agent's networks see: the tracking errors, the default; raw:
 #     the simulator's observation, as the report's agents saw it — BENCHMARKS.md's earlier tables)
 #   BIN=path/to/gyro-server (skips the build; default: build and use target/release)
+#   PHASES="nominal randomized offline" (which phases to run; e.g. PHASES=randomized for the
+#     Table 19 comparison alone)
 # At the default 60 k environment steps the online methods are still learning (with the error
 # features ParPI is at 8–40 % success at 50–75 k steps); BENCHMARKS.md's online tables use
 # ENV_STEPS=200000, which takes ≈ 3 h here (ParPI 8–13 min, SAC 6–7 min per run, two at a time).
@@ -35,6 +38,7 @@ ENV_STEPS=${ENV_STEPS:-60000}
 ENVS=${ENVS:-4}
 UPDATES_PER_STEP=${UPDATES_PER_STEP:-2}
 HIDDEN=${HIDDEN:-64x2}
+PARPI_HIDDEN=${PARPI_HIDDEN:-$HIDDEN}
 DISCREPANCIES=${DISCREPANCIES:-"jsd rkl wd-sn wd-gp wd-gp0@0.01 hinge"}
 PARPI_RANDOMIZED=${PARPI_RANDOMIZED:-wd-gp0@0.01}
 BRAC_DISCREPANCY=${BRAC_DISCREPANCY:-wd-gp0@0.01}
@@ -45,6 +49,14 @@ DATASETS=${DATASETS:-"fl-noisy mixed"}
 EPISODES=${EPISODES:-1000}
 JOBS=${JOBS:-2}
 OBSERVATION=${OBSERVATION:-errors}
+PHASES=${PHASES:-"nominal randomized offline"}
+for phase in $PHASES; do
+  case $phase in
+    nominal|randomized|offline) ;;
+    *) echo "unknown phase '$phase' in PHASES (nominal, randomized, offline)" >&2; exit 2 ;;
+  esac
+done
+wants() { [[ " $PHASES " == *" $1 "* ]]; }
 export RAYON_NUM_THREADS=1
 start=$(date +%s)
 if [ -n "${BIN:-}" ]; then
@@ -78,6 +90,7 @@ parpi_set() {
 source scripts/lib/queue.sh
 
 # Phase 1: nominal model, online from scratch.
+if wants nominal; then
 nominal=()
 for seed in $SEEDS; do
   d="$out/nominal/td3-report-s$seed"; nominal+=("$d")
@@ -87,15 +100,17 @@ for seed in $SEEDS; do
   for disc in $DISCREPANCIES; do
     d="$out/nominal/parpi-$disc-s$seed"; nominal+=("$d")
     # shellcheck disable=SC2046 # parpi_set's words are separate settings
-    enqueue "$d" --algo parpi --seed "$seed" "${online[@]}" hidden="$HIDDEN" $(parpi_set "$disc")
+    enqueue "$d" --algo parpi --seed "$seed" "${online[@]}" hidden="$PARPI_HIDDEN" $(parpi_set "$disc")
   done
 done
 mkdir -p "$out/nominal"
 echo "phase 1: nominal model, ${#queue[@]} runs of $ENV_STEPS environment steps ($updates updates)"
 drain
 "$bin" compare --out "$out/nominal" "${nominal[@]}" > /dev/null
+fi
 
 # Phase 2: the report's domain randomization (inertias ±30 %, friction), evaluated under it.
+if wants randomized; then
 randomized=()
 for seed in $SEEDS; do
   d="$out/randomized/td3-report-s$seed"; randomized+=("$d")
@@ -104,15 +119,17 @@ for seed in $SEEDS; do
   enqueue "$d" --algo sac --seed "$seed" --randomization report "${online[@]}" hidden="$HIDDEN"
   d="$out/randomized/parpi-$PARPI_RANDOMIZED-s$seed"; randomized+=("$d")
   # shellcheck disable=SC2046
-  enqueue "$d" --algo parpi --seed "$seed" --randomization report "${online[@]}" hidden="$HIDDEN" \
+  enqueue "$d" --algo parpi --seed "$seed" --randomization report "${online[@]}" hidden="$PARPI_HIDDEN" \
     $(parpi_set "$PARPI_RANDOMIZED")
 done
 mkdir -p "$out/randomized"
 echo "phase 2: report randomization, ${#queue[@]} runs"
 drain
 "$bin" compare --out "$out/randomized" "${randomized[@]}" > /dev/null
+fi
 
 # Phase 3: offline, ParPI-BRAC beside TRQAM on the same datasets.
+if wants offline; then
 mkdir -p "$out/offline"
 for name in $DATASETS; do
   data="$out/offline/$name.safetensors"
@@ -138,8 +155,10 @@ for name in $DATASETS; do
   drain
   "$bin" compare --out "$out/offline/$name" "${runs[@]}" > /dev/null
 done
+fi
 
 for table in "$out"/nominal/comparison.md "$out"/randomized/comparison.md "$out"/offline/*/comparison.md; do
+  [ -f "$table" ] || continue
   echo; echo "## $table"; cat "$table"
 done
 echo "wall time: $(( $(date +%s) - start )) s"
