@@ -91,70 +91,70 @@ source scripts/lib/queue.sh
 
 # Phase 1: nominal model, online from scratch.
 if wants nominal; then
-nominal=()
-for seed in $SEEDS; do
-  d="$out/nominal/td3-report-s$seed"; nominal+=("$d")
-  enqueue "$d" --algo td3 --seed "$seed" "${online[@]}" preset=report
-  d="$out/nominal/sac-s$seed"; nominal+=("$d")
-  enqueue "$d" --algo sac --seed "$seed" "${online[@]}" hidden="$HIDDEN"
-  for disc in $DISCREPANCIES; do
-    d="$out/nominal/parpi-$disc-s$seed"; nominal+=("$d")
-    # shellcheck disable=SC2046 # parpi_set's words are separate settings
-    enqueue "$d" --algo parpi --seed "$seed" "${online[@]}" hidden="$PARPI_HIDDEN" $(parpi_set "$disc")
+  nominal=()
+  for seed in $SEEDS; do
+    d="$out/nominal/td3-report-s$seed"; nominal+=("$d")
+    enqueue "$d" --algo td3 --seed "$seed" "${online[@]}" preset=report
+    d="$out/nominal/sac-s$seed"; nominal+=("$d")
+    enqueue "$d" --algo sac --seed "$seed" "${online[@]}" hidden="$HIDDEN"
+    for disc in $DISCREPANCIES; do
+      d="$out/nominal/parpi-$disc-s$seed"; nominal+=("$d")
+      # shellcheck disable=SC2046 # parpi_set's words are separate settings
+      enqueue "$d" --algo parpi --seed "$seed" "${online[@]}" hidden="$PARPI_HIDDEN" $(parpi_set "$disc")
+    done
   done
-done
-mkdir -p "$out/nominal"
-echo "phase 1: nominal model, ${#queue[@]} runs of $ENV_STEPS environment steps ($updates updates)"
-drain
-"$bin" compare --out "$out/nominal" "${nominal[@]}" > /dev/null
+  mkdir -p "$out/nominal"
+  echo "phase 1: nominal model, ${#queue[@]} runs of $ENV_STEPS environment steps ($updates updates)"
+  drain
+  "$bin" compare --out "$out/nominal" "${nominal[@]}" > /dev/null
 fi
 
 # Phase 2: the report's domain randomization (inertias ±30 %, friction), evaluated under it.
 if wants randomized; then
-randomized=()
-for seed in $SEEDS; do
-  d="$out/randomized/td3-report-s$seed"; randomized+=("$d")
-  enqueue "$d" --algo td3 --seed "$seed" --randomization report "${online[@]}" preset=report
-  d="$out/randomized/sac-s$seed"; randomized+=("$d")
-  enqueue "$d" --algo sac --seed "$seed" --randomization report "${online[@]}" hidden="$HIDDEN"
-  d="$out/randomized/parpi-$PARPI_RANDOMIZED-s$seed"; randomized+=("$d")
-  # shellcheck disable=SC2046
-  enqueue "$d" --algo parpi --seed "$seed" --randomization report "${online[@]}" hidden="$PARPI_HIDDEN" \
-    $(parpi_set "$PARPI_RANDOMIZED")
-done
-mkdir -p "$out/randomized"
-echo "phase 2: report randomization, ${#queue[@]} runs"
-drain
-"$bin" compare --out "$out/randomized" "${randomized[@]}" > /dev/null
+  randomized=()
+  for seed in $SEEDS; do
+    d="$out/randomized/td3-report-s$seed"; randomized+=("$d")
+    enqueue "$d" --algo td3 --seed "$seed" --randomization report "${online[@]}" preset=report
+    d="$out/randomized/sac-s$seed"; randomized+=("$d")
+    enqueue "$d" --algo sac --seed "$seed" --randomization report "${online[@]}" hidden="$HIDDEN"
+    d="$out/randomized/parpi-$PARPI_RANDOMIZED-s$seed"; randomized+=("$d")
+    # shellcheck disable=SC2046
+    enqueue "$d" --algo parpi --seed "$seed" --randomization report "${online[@]}" hidden="$PARPI_HIDDEN" \
+      $(parpi_set "$PARPI_RANDOMIZED")
+  done
+  mkdir -p "$out/randomized"
+  echo "phase 2: report randomization, ${#queue[@]} runs"
+  drain
+  "$bin" compare --out "$out/randomized" "${randomized[@]}" > /dev/null
 fi
 
 # Phase 3: offline, ParPI-BRAC beside TRQAM on the same datasets.
 if wants offline; then
-mkdir -p "$out/offline"
-for name in $DATASETS; do
-  data="$out/offline/$name.safetensors"
-  [ -f "$data" ] || "$bin" dataset --preset "$name" --episodes "$EPISODES" --seed 1000 -o "$data" > /dev/null
-done
-offline_common=(--offline-steps "$OFFLINE_STEPS" --online-steps 0
-                --set observation="$OBSERVATION" eval_every=$(( OFFLINE_STEPS / 3 )) eval_trials=50 final_eval_trials=200
-                checkpoint_every=0 log_every=250)
-for name in $DATASETS; do
-  runs=()
-  for seed in $SEEDS; do
-    d="$out/offline/$name/parpi-brac-s$seed"; runs+=("$d")
-    # shellcheck disable=SC2046
-    enqueue "$d" --algo parpi --seed "$seed" --dataset "$out/offline/$name.safetensors" \
-      "${offline_common[@]}" hidden="$OFFLINE_HIDDEN" offline=true $(parpi_set "$BRAC_DISCREPANCY")
-    d="$out/offline/$name/trqam-s$seed"; runs+=("$d")
-    enqueue "$d" --algo trqam --seed "$seed" --dataset "$out/offline/$name.safetensors" \
-      --pretrain-steps "$PRETRAIN" "${offline_common[@]}" hidden="$OFFLINE_HIDDEN" \
-      critic_hidden="$OFFLINE_HIDDEN"
+  mkdir -p "$out/offline"
+  for name in $DATASETS; do
+    data="$out/offline/$name.safetensors"
+    [ -f "$data" ] || "$bin" dataset --preset "$name" --episodes "$EPISODES" --seed 1000 -o "$data" > /dev/null
   done
-  mkdir -p "$out/offline/$name"
-  echo "phase 3: offline on $name, ${#queue[@]} runs of $OFFLINE_STEPS updates"
-  drain
-  "$bin" compare --out "$out/offline/$name" "${runs[@]}" > /dev/null
-done
+  offline_common=(--offline-steps "$OFFLINE_STEPS" --online-steps 0
+                  --set observation="$OBSERVATION" eval_every=$(( OFFLINE_STEPS / 3 )) eval_trials=50 final_eval_trials=200
+                  checkpoint_every=0 log_every=250)
+  for name in $DATASETS; do
+    runs=()
+    for seed in $SEEDS; do
+      d="$out/offline/$name/parpi-brac-s$seed"; runs+=("$d")
+      # shellcheck disable=SC2046
+      enqueue "$d" --algo parpi --seed "$seed" --dataset "$out/offline/$name.safetensors" \
+        "${offline_common[@]}" hidden="$OFFLINE_HIDDEN" offline=true $(parpi_set "$BRAC_DISCREPANCY")
+      d="$out/offline/$name/trqam-s$seed"; runs+=("$d")
+      enqueue "$d" --algo trqam --seed "$seed" --dataset "$out/offline/$name.safetensors" \
+        --pretrain-steps "$PRETRAIN" "${offline_common[@]}" hidden="$OFFLINE_HIDDEN" \
+        critic_hidden="$OFFLINE_HIDDEN"
+    done
+    mkdir -p "$out/offline/$name"
+    echo "phase 3: offline on $name, ${#queue[@]} runs of $OFFLINE_STEPS updates"
+    drain
+    "$bin" compare --out "$out/offline/$name" "${runs[@]}" > /dev/null
+  done
 fi
 
 for table in "$out"/nominal/comparison.md "$out"/randomized/comparison.md "$out"/offline/*/comparison.md; do
