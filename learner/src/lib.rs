@@ -1,7 +1,7 @@
-//! Off-policy learning for the gyroscope (TRQAM, QAM, ParPI, TD3, SAC, BC, FQL) — the foundations.
+//! Off-policy learning for the gyroscope (TRQAM, QAM, ParPI, TD3, TD3+BC, SAC, BC, FQL): the
+//! algorithms, the shared training loop, and the one orchestration that turns a run spec into a run.
 //!
-//! The math follows `spec/algorithms.md`; this crate holds no algorithm or training loop yet, only
-//! the pieces they are built from:
+//! The math follows `spec/algorithms.md`. Modules, bottom up:
 //!
 //! | module | its one job |
 //! |---|---|
@@ -17,11 +17,13 @@
 //! | [`actors`] | remote actors: the online phase's experience source ([`actors::ActorMode`]) and the hook the loop serves them through |
 //! | [`features`] | observation features the networks see (`raw`, or the tracking `errors`) and the wrapper that applies them |
 //! | [`algo`] | the [`algo::Algorithm`] trait the training loop drives, and its evaluation adapter |
-//! | [`algos`] | the algorithms, one file each (BC, QAM, TRQAM, …) |
+//! | [`algos`] | the algorithms, one file each, their kit, and the registry: the one place an algorithm is named |
 //! | [`train`] | the shared training loop: offline and online phases, evaluation, metric events, exact checkpoints |
 //! | [`env`] | [`env::EnvSource`]: the trait every environment source (local or remote) implements |
 //! | [`datagen`] | the named offline datasets (`fl-expert`, `fl-noisy`, `random`, `mixed`) and their generator |
 //! | [`flow`] | [`FlowPolicy`]: velocity field, Euler ODE sampler, flow-matching loss L_BC |
+//! | [`run`] | the orchestration: run spec → validated plan → trained run directory with reports and plots |
+//! | [`plot`] | SVG plots: step responses, learning curves, comparison curves |
 //! | [`tensorboard`] | TensorBoard event files (TFRecord framing, scalar summaries) and their sink |
 //!
 //! Conventions: tensors are row-major `[B, …]`; ensembles put members first, `[E, B, …]`.
@@ -43,8 +45,10 @@ pub mod nn;
 pub mod ops;
 pub mod optim;
 pub mod params;
+pub mod plot;
 pub mod replay;
 pub mod rng;
+pub mod run;
 pub mod tensorboard;
 pub mod train;
 pub mod transitions;

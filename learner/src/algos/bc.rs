@@ -7,6 +7,7 @@ use std::path::Path;
 use candle_core::DType;
 use serde::{Deserialize, Serialize};
 
+use super::registry::AlgoConfig;
 use crate::algo::{act_with_noise, Algorithm, Metric};
 use crate::error::{ensure, invalid, Context, Result};
 use crate::flow::{bc_loss_sampled, FlowConfig, FlowPolicy};
@@ -14,6 +15,8 @@ use crate::optim::{clip_grad_norm, Adam, AdamConfig};
 use crate::params::ParamStore;
 use crate::replay::Batch;
 use crate::rng::RunRng;
+
+use super::kit::*;
 
 /// BC hyperparameters (spec §0–§1 defaults; 256×3 GELU velocity field, K = 10).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -56,7 +59,7 @@ impl BcConfig {
                 )))
             }
         }
-        self.validate()
+        Ok(())
     }
 
     pub fn validate(&self) -> Result<()> {
@@ -71,30 +74,6 @@ impl BcConfig {
         );
         self.flow.validate()
     }
-}
-
-/// `256x3` → [256, 256, 256]; `400,300` → [400, 300].
-pub fn parse_hidden(value: &str) -> Result<Vec<usize>> {
-    let bad = || {
-        invalid(format!(
-            "hidden: `{value}` is not WIDTHxDEPTH or a comma list of widths"
-        ))
-    };
-    let widths: Vec<usize> = if let Some((w, d)) = value.split_once('x') {
-        let w: usize = w.trim().parse().map_err(|_| bad())?;
-        let d: usize = d.trim().parse().map_err(|_| bad())?;
-        vec![w; d]
-    } else {
-        value
-            .split(',')
-            .map(|w| w.trim().parse().map_err(|_| bad()))
-            .collect::<Result<_>>()?
-    };
-    ensure!(
-        !widths.is_empty() && widths.iter().all(|&w| (1..=8192).contains(&w)) && widths.len() <= 16,
-        "hidden: widths must be 1..=8192, at most 16 layers, got {value}"
-    );
-    Ok(widths)
 }
 
 pub struct Bc {
@@ -188,5 +167,22 @@ impl Algorithm for Bc {
             .and_then(|u| u.parse().ok())
             .ok_or_else(|| invalid("bc checkpoint has no update count"))?;
         Ok(())
+    }
+}
+impl AlgoConfig for BcConfig {
+    type Algo = Bc;
+    fn set(&mut self, key: &str, value: &str) -> Result<()> {
+        BcConfig::set(self, key, value)
+    }
+    fn validate(&self) -> Result<()> {
+        BcConfig::validate(self)
+    }
+    fn build(self, rng: &mut RunRng) -> Result<Bc> {
+        Bc::new(self, rng)
+    }
+    /// The BC fit: one tracked forward and its parameter backward, 3B rows of v.
+    fn update_gflop(&self, batch: usize) -> Option<f64> {
+        let f = &self.flow;
+        Some(3.0 * batch as f64 * row_flops(f.obs_dim + f.act_dim + 1, &f.hidden, f.act_dim) / 1e9)
     }
 }

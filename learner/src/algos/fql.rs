@@ -19,8 +19,9 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
+use super::kit::{scalar, set_config_field, td_loss, TdInputs};
+use super::registry::AlgoConfig;
 use crate::algo::{act_with_noise, Algorithm, Metric};
-use crate::algos::common::{scalar, set_config_field, td_loss, TdInputs};
 use crate::error::{ensure, invalid, Context, Result};
 use crate::flow::{bc_loss_sampled, clip_action, sample_actions, FlowConfig, FlowPolicy};
 use crate::nn::{Activation, Aggregate, Mlp, MlpConfig};
@@ -74,8 +75,7 @@ impl Default for FqlConfig {
 impl FqlConfig {
     /// Sets one `key=value` field (any field name above; lists as `256x3`).
     pub fn set(&mut self, key: &str, value: &str) -> Result<()> {
-        set_config_field(self, key, value)?;
-        self.validate()
+        set_config_field(self, key, value)
     }
 
     pub fn validate(&self) -> Result<()> {
@@ -302,6 +302,22 @@ impl Algorithm for Fql {
     }
 }
 
+impl AlgoConfig for FqlConfig {
+    type Algo = Fql;
+    fn set(&mut self, key: &str, value: &str) -> Result<()> {
+        FqlConfig::set(self, key, value)
+    }
+    fn validate(&self) -> Result<()> {
+        FqlConfig::validate(self)
+    }
+    fn build(self, rng: &mut RunRng) -> Result<Fql> {
+        Fql::new(self, rng)
+    }
+    fn critics(&self) -> Option<usize> {
+        Some(self.critics)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -396,7 +412,9 @@ mod tests {
     fn unknown_settings_are_errors() {
         let mut c = FqlConfig::default();
         assert!(c.set("alpah", "3").is_err());
-        assert!(c.set("alpha", "-1").is_err());
+        // `set` stores; validation is once, at build.
+        c.set("alpha", "-1").unwrap();
+        assert!(c.validate().is_err());
         assert!(c.set("critics", "many").is_err());
     }
 }

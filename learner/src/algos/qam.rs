@@ -11,12 +11,14 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use super::registry::AlgoConfig;
 use crate::algo::{Algorithm, Metric};
 use crate::error::{invalid, Result};
 use crate::replay::Batch;
 use crate::rng::RunRng;
 
-use super::common::{apply_assignments, set_config_field, AmConfig, AmCore, AmScales, FixedCritic};
+use super::adjoint::{AmConfig, AmCore, AmScales, FixedCritic};
+use super::kit::*;
 
 /// QAM's configuration: the shared network settings ([`AmConfig`], flattened: its keys are
 /// QAM's keys) and the temperature.
@@ -182,9 +184,29 @@ impl Algorithm for Qam {
     }
 }
 
+impl AlgoConfig for QamConfig {
+    type Algo = Qam;
+    fn set(&mut self, key: &str, value: &str) -> Result<()> {
+        QamConfig::set(self, key, value)
+    }
+    fn validate(&self) -> Result<()> {
+        QamConfig::validate(self)
+    }
+    fn build(self, rng: &mut RunRng) -> Result<Qam> {
+        Qam::new(self, rng)
+    }
+
+    fn update_gflop(&self, batch: usize) -> Option<f64> {
+        Some(self.am.update_gflop(batch))
+    }
+    fn critics(&self) -> Option<usize> {
+        Some(self.am.critics)
+    }
+}
+
 #[cfg(test)]
 mod tests {
-    use super::super::common::testkit::*;
+    use super::super::kit::testkit::am::*;
     use super::*;
     use crate::rng::{normal, seeded};
     use candle_core::{DType, Device};

@@ -17,14 +17,14 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use super::registry::AlgoConfig;
 use crate::algo::{Algorithm, Metric};
 use crate::error::{invalid, Result};
 use crate::replay::Batch;
 use crate::rng::RunRng;
 
-use super::common::{
-    apply_assignments, f64_to_json, set_config_field, AmConfig, AmCore, AmScales, FixedCritic,
-};
+use super::adjoint::{AmConfig, AmCore, AmScales, FixedCritic};
+use super::kit::*;
 
 /// Where λ acts (spec §3's ablation).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -311,9 +311,38 @@ impl Algorithm for Trqam {
     }
 }
 
+impl AlgoConfig for TrqamConfig {
+    type Algo = Trqam;
+    fn set(&mut self, key: &str, value: &str) -> Result<()> {
+        TrqamConfig::set(self, key, value)
+    }
+    fn validate(&self) -> Result<()> {
+        TrqamConfig::validate(self)
+    }
+    fn build(self, rng: &mut RunRng) -> Result<Trqam> {
+        Trqam::new(self, rng)
+    }
+    /// λ's mode when it is not the spec's internal one (`-fixed`, `-external`).
+    fn variant(&self) -> String {
+        match serde_json::to_value(self.lambda_mode) {
+            Ok(serde_json::Value::String(mode)) if self.lambda_mode != LambdaMode::Internal => {
+                format!("-{mode}")
+            }
+            _ => String::new(),
+        }
+    }
+
+    fn update_gflop(&self, batch: usize) -> Option<f64> {
+        Some(self.am.update_gflop(batch))
+    }
+    fn critics(&self) -> Option<usize> {
+        Some(self.am.critics)
+    }
+}
+
 #[cfg(test)]
 mod tests {
-    use super::super::common::testkit::*;
+    use super::super::kit::testkit::am::*;
     use super::*;
     use crate::rng::seeded;
 
