@@ -1,12 +1,9 @@
 //! `gyro-server`: the gyroscope simulation-and-training server and its headless commands.
 
-mod health_cmd;
-
 use clap::{Parser, Subcommand};
 // The commands live in the library (src/lib.rs), which the fuzz targets and tests link too.
-use gyro_server::{
-    bench, compare_cmd, dataset_cmd, learner, sim_commands, sim_service, train_cmd, up,
-};
+use gyro_server::commands::{bench, compare, dataset, health, rollout, train, up};
+use gyro_server::{learner_service, sim_service};
 
 /// The gyroscope simulation-and-training server.
 ///
@@ -25,27 +22,27 @@ enum Command {
     /// Start the all-in-one server on this machine and print where to look.
     Up(up::UpArgs),
     /// Run one named scenario with a controller and print its trajectory (441 samples).
-    Rollout(sim_commands::RolloutArgs),
+    Rollout(rollout::RolloutArgs),
     /// Evaluate a controller with the evaluation protocol (200 seeded trials) and print the metrics.
-    Eval(sim_commands::EvalArgs),
+    Eval(rollout::EvalArgs),
     /// Generate an offline dataset (fl-expert, fl-noisy, random, mixed) as a safetensors file.
-    Dataset(dataset_cmd::DatasetArgs),
+    Dataset(dataset::DatasetArgs),
     /// Serve the batched simulator over gRPC (gyro.sim.v1.Simulator, with health and reflection).
     Sim(sim_service::SimArgs),
     /// Serve the learner: runs, metrics and policies over gRPC (gyro.learner.v1.Learner) and HTTP
     /// (JSON API, Server-Sent Events, Prometheus /metrics, dashboard), with a SQLite run store.
-    Learner(learner::LearnerArgs),
+    Learner(learner_service::LearnerArgs),
     /// Train a controller (offline on a dataset, then online in the simulator) into a run directory.
-    Train(train_cmd::TrainArgs),
+    Train(train::TrainArgs),
     /// Compare finished run directories: a table beside the report's TD3 and FL columns, learning
     /// curves and the KL-tracking plot.
-    Compare(compare_cmd::CompareArgs),
+    Compare(compare::CompareArgs),
     /// Measure throughput.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
     /// Probe a running server's health (gRPC health service, HTTP /healthz): exit status 0 when
     /// healthy, 1 when not. For container health checks.
-    Health(health_cmd::HealthArgs),
+    Health(health::HealthArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -66,15 +63,15 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Up(args) => up::run(args),
-        Command::Rollout(args) => sim_commands::rollout(args),
-        Command::Eval(args) => sim_commands::eval(args),
+        Command::Rollout(args) => rollout::rollout(args),
+        Command::Eval(args) => rollout::eval(args),
         Command::Bench(cmd) => bench::run(cmd),
         Command::Sim(args) => sim_service::run(args),
-        Command::Learner(args) => learner::run(args),
-        Command::Dataset(args) => dataset_cmd::run(args),
-        Command::Train(args) => train_cmd::run(args),
-        Command::Compare(args) => compare_cmd::run(args),
-        Command::Health(args) => return health_cmd::run(args),
+        Command::Learner(args) => learner_service::run(args),
+        Command::Dataset(args) => dataset::run(args),
+        Command::Train(args) => train::run(args),
+        Command::Compare(args) => compare::run(args),
+        Command::Health(args) => return health::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -22,7 +22,7 @@ use gyro_proto::sim::v1 as spb;
 use gyro_sim::OBS_DIM;
 use prost::Message;
 
-use crate::learner::spec::{self, RunSpec};
+use crate::learner_service::spec::{self, RunSpec};
 use crate::sim_service::{step_message_bytes, LocalSession, SimConfig};
 
 /// Largest batch the fuzzed simulator accepts (small, so that every accepted batch is cheap).
@@ -233,7 +233,7 @@ pub fn learner_input(data: &[u8]) -> Outcome {
     match mode % 8 {
         0 => match lpb::StartRunRequest::decode(body) {
             Ok(req) => match req.spec {
-                Some(s) => check_plan(&crate::learner::grpc::spec_from_pb(s), &mut outcome),
+                Some(s) => check_plan(&crate::learner_service::grpc::spec_from_pb(s), &mut outcome),
                 None => outcome.rejected += 1,
             },
             Err(_) => outcome.undecodable += 1,

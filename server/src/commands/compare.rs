@@ -9,7 +9,7 @@ use clap::Args;
 use gyro_learner::train::MetricEvent;
 use gyro_sim::EvalReport;
 
-use crate::train_cmd::RunFile;
+use crate::commands::train::RunFile;
 
 #[derive(Args, Debug)]
 pub struct CompareArgs {
@@ -101,7 +101,7 @@ fn run_label(run: &RunFile) -> String {
         _ => {}
     }
     // Only the non-default features are named.
-    let features = crate::train_cmd::recorded_observation(cfg)
+    let features = crate::commands::train::recorded_observation(cfg)
         .unwrap_or(gyro_learner::features::Observation::Raw);
     if features != gyro_learner::features::Observation::default() {
         label.push_str(&format!(" obs={}", features.name()));
@@ -315,7 +315,7 @@ pub fn run(args: CompareArgs) -> anyhow::Result<()> {
         Axis::EnvSteps,
     );
     if !env_curves.is_empty() {
-        crate::plot::curves(
+        crate::util::plot::curves(
             &args.out.join("learning_curves_env_steps.svg"),
             &env_curves,
             "success rate (mean over seeds)",
@@ -329,7 +329,7 @@ pub fn run(args: CompareArgs) -> anyhow::Result<()> {
             |key| key == "eval/theta_mae" || key == "eval/phi_mae",
             Axis::EnvSteps,
         );
-        crate::plot::curves(
+        crate::util::plot::curves(
             &args.out.join("mae_env_steps.svg"),
             &mae_curves,
             "MAE, mean of θ and φ [rad] (mean over seeds)",
@@ -359,7 +359,7 @@ pub fn run(args: CompareArgs) -> anyhow::Result<()> {
         |key| key == "eval/success_rate",
         Axis::Updates,
     );
-    crate::plot::curves(
+    crate::util::plot::curves(
         &args.out.join("learning_curves.svg"),
         &curves,
         "success rate (mean over seeds)",
@@ -396,7 +396,7 @@ pub fn run(args: CompareArgs) -> anyhow::Result<()> {
             .iter()
             .flat_map(|(_, p)| p.iter().map(|q| q.1))
             .fold(eps * 1.5, f64::max);
-        crate::plot::curves(
+        crate::util::plot::curves(
             &args.out.join("kl_tracking.svg"),
             &kl,
             "KL EMA against the budget",
@@ -432,7 +432,7 @@ mod tests {
             .iter()
             .map(|(k, v)| (k.to_string(), v.to_string()))
             .collect();
-        let (_, algo_config) = crate::train_cmd::build_algorithm(algo, &settings, 0).unwrap();
+        let (_, algo_config) = crate::commands::train::build_algorithm(algo, &settings, 0).unwrap();
         let mut train = TrainConfig::default();
         train.env.randomization = randomization;
         run_label(&RunFile {

@@ -7,11 +7,11 @@ use std::time::Duration;
 
 use clap::Args;
 
-use crate::learner::auth::Token;
-use crate::learner::manager::Manager;
-use crate::learner::spec::RunSpec;
-use crate::learner::store::Status;
-use crate::learner::{self, LearnerArgs};
+use crate::learner_service::auth::Token;
+use crate::learner_service::manager::Manager;
+use crate::learner_service::spec::RunSpec;
+use crate::learner_service::store::Status;
+use crate::learner_service::{self, LearnerArgs};
 
 #[derive(Args, Debug)]
 pub struct UpArgs {
@@ -32,7 +32,7 @@ pub struct UpArgs {
 /// core here (BENCHMARKS.md), with frequent metrics and evaluations so the dashboard's curves
 /// start filling within a minute.
 pub fn default_spec() -> (RunSpec, Option<&'static str>) {
-    let trqam = crate::train_cmd::build_algorithm("trqam", &[], 0).is_ok();
+    let trqam = crate::commands::train::build_algorithm("trqam", &[], 0).is_ok();
     let mut settings: BTreeMap<String, String> = [
         ("eval_every", "2500"),
         ("eval_trials", "20"),
@@ -115,14 +115,14 @@ pub fn run(args: UpArgs) -> anyhow::Result<()> {
         anyhow::bail!("--duration must be ≥ 0");
     }
     let token = Token::new(args.server.token.clone())?;
-    learner::runtime()?.block_on(async move {
+    learner_service::runtime()?.block_on(async move {
         println!("gyro-server up: learner (gRPC + HTTP + dashboard) with the in-process simulator");
-        let (manager, grpc, http, addrs) = learner::bind(&args.server).await?;
+        let (manager, grpc, http, addrs) = learner_service::bind(&args.server).await?;
         if !args.no_default_run {
             let m = manager.clone();
             tokio::task::spawn_blocking(move || start_default_run(&m)).await??;
         }
-        learner::announce(&addrs);
+        learner_service::announce(&addrs);
         let duration = args.duration;
         let stop = async move {
             if duration > 0.0 {
@@ -132,7 +132,7 @@ pub fn run(args: UpArgs) -> anyhow::Result<()> {
                 std::future::pending::<()>().await;
             }
         };
-        learner::serve_until(manager, token, grpc, http, stop).await
+        learner_service::serve_until(manager, token, grpc, http, stop).await
     })
 }
 
@@ -144,7 +144,7 @@ mod tests {
     fn the_default_run_is_a_valid_spec_with_pretraining_and_small_networks() {
         let (spec, note) = default_spec();
         assert_eq!(spec.algo, "trqam", "{note:?}");
-        let plan = crate::learner::spec::plan(&spec, std::path::Path::new("/nonexistent"))
+        let plan = crate::learner_service::spec::plan(&spec, std::path::Path::new("/nonexistent"))
             .expect("the default spec plans");
         assert_eq!(plan.train.pretrain_steps, 2_000);
         assert_eq!(

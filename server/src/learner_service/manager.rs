@@ -54,7 +54,7 @@ use super::actors::{ActorView, ChannelHub, RunPort};
 use super::spec::{self, DataChoice, RunSpec};
 use super::store::{RunRow, Status, Store, StoredEvent};
 use crate::remote_env::{RemoteEnv, SimState, StatusHandle};
-use crate::train_cmd::{build_algorithm, RunFile};
+use crate::commands::train::{build_algorithm, RunFile};
 
 /// Capacity of the broadcast channel of metric events and status changes.
 const BUS_CAPACITY: usize = 4096;
@@ -904,7 +904,7 @@ impl Manager {
             .filter_map(|e| e.value.map(|v| (e.step as f64, v)))
             .collect();
         let label = row.spec.algo.clone();
-        let plots = crate::plot::learning_curve(
+        let plots = crate::util::plot::learning_curve(
             &dir.join("learning_curve.svg"),
             &curve,
             &format!("{id} {label} success rate"),
@@ -916,7 +916,7 @@ impl Manager {
                 label: label.clone(),
             };
             let traj = gyro_sim::Scenario::by_name("step")?.rollout(&mut policy, |_| {})?;
-            crate::plot::step_response(
+            crate::util::plot::step_response(
                 &dir.join("step_response.svg"),
                 &traj,
                 &format!("step — {id} {label}"),

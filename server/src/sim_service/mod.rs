@@ -651,7 +651,7 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
         tracing::info!(%addr, ?config, "sim service ready");
         let (stop_tx, stop_rx) = watch::channel(false);
         tokio::spawn(async move {
-            crate::shutdown::signal().await;
+            crate::util::shutdown::signal().await;
             stop_tx.send_replace(true);
         });
         let mut stop = stop_rx.clone();

@@ -8,7 +8,7 @@ use gyro_learner::datagen::{self, DataSource};
 use gyro_sim::EnvConfig;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::envargs::EnvArgs;
+use crate::util::envargs::EnvArgs;
 
 #[derive(Args, Debug)]
 pub struct DatasetArgs {

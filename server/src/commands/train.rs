@@ -371,7 +371,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         .filter(|e| e.key == "eval/success_rate")
         .map(|e| (e.step as f64, e.value))
         .collect();
-    crate::plot::learning_curve(
+    crate::util::plot::learning_curve(
         &args.out.join("learning_curve.svg"),
         &curve,
         &format!("{} success rate", args.algo),
@@ -382,7 +382,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         label: args.algo.clone(),
     };
     let traj = Scenario::by_name("step")?.rollout(&mut policy, |_| {})?;
-    crate::plot::step_response(
+    crate::util::plot::step_response(
         &args.out.join("step_response.svg"),
         &traj,
         &format!("step — {}", args.algo),

@@ -201,7 +201,7 @@ where
     tokio::spawn(async move {
         tokio::select! {
             _ = shutdown => {}
-            _ = crate::shutdown::signal() => {}
+            _ = crate::util::shutdown::signal() => {}
         }
         tx.send_replace(true);
     });

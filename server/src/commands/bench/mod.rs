@@ -9,6 +9,8 @@ use gyro_sim::{BatchEnv, EnvConfig, ACT_DIM};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
+pub mod http;
+
 #[derive(Subcommand, Debug)]
 pub enum BenchCommand {
     /// Environment steps per second of the batched simulator (random actions, autoreset on).
@@ -17,7 +19,7 @@ pub enum BenchCommand {
     Learner(LearnerBenchArgs),
     /// A bounded load test of a learner's HTTP API on loopback: requests/s and latency
     /// percentiles of GET /api/runs, /api/runs/{id}, /metrics and /healthz.
-    Http(crate::bench_http::HttpBenchArgs),
+    Http(http::HttpBenchArgs),
 }
 
 #[derive(Args, Debug)]
@@ -93,7 +95,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Sim(args) => sim(args),
         BenchCommand::Learner(args) => learner(args),
-        BenchCommand::Http(args) => crate::bench_http::run(args),
+        BenchCommand::Http(args) => http::run(args),
     }
 }
 
@@ -279,7 +281,7 @@ fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
         .find(|(k, _)| k == "flow_steps")
         .map_or(Ok(10), |(_, v)| v.parse::<usize>())
         .context("flow_steps")?;
-    let (mut algo, _) = crate::train_cmd::build_algorithm(&args.algo, &settings, 0)?;
+    let (mut algo, _) = crate::commands::train::build_algorithm(&args.algo, &settings, 0)?;
     let mut rng = gyro_learner::rng::seeded(7);
     let dev = candle_core::Device::Cpu;
     let b = args.batch;

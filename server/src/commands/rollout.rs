@@ -5,7 +5,7 @@ use clap::{Args, ValueEnum};
 use gyro_sim::eval::{evaluate, EvalOptions, DEFAULT_EVAL_SEED, DEFAULT_TRIALS};
 use gyro_sim::{EnvConfig, FlController, Policy, Scenario};
 
-use crate::envargs::EnvArgs;
+use crate::util::envargs::EnvArgs;
 
 /// The controllers these commands can run.
 pub fn policy_by_name(name: &str) -> anyhow::Result<Box<dyn Policy>> {
@@ -47,7 +47,7 @@ pub fn rollout(args: RolloutArgs) -> anyhow::Result<()> {
     let scenario = Scenario { config, ..scenario };
     let traj = scenario.rollout(policy.as_mut(), |_| {})?;
     if let Some(path) = &args.plot {
-        crate::plot::step_response(
+        crate::util::plot::step_response(
             path,
             &traj,
             &format!("{} — {}", scenario.name, policy.name()),
@@ -94,7 +94,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let loaded = args
         .checkpoint
         .as_deref()
-        .map(crate::train_cmd::load_trained)
+        .map(crate::commands::train::load_trained)
         .transpose()?;
     let mut trained;
     let mut fl;

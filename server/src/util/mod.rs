@@ -1,0 +1,5 @@
+//! Small pieces several commands and both services share.
+
+pub mod envargs;
+pub mod plot;
+pub mod shutdown;
