@@ -28,7 +28,7 @@ use gyro_sim::{ACT_DIM, OBS_DIM};
 use serde::Serialize;
 use tokio::sync::{mpsc, oneshot};
 
-use super::manager::ApiError;
+use super::error::ApiError;
 
 /// Most observation rows one Act may carry.
 pub const MAX_ACT_ROWS: usize = 16_384;
@@ -94,6 +94,11 @@ fn ended() -> ApiError {
     ApiError::Conflict("the run ended; it takes no more requests".into())
 }
 
+/// A request the run had taken but dropped unanswered: it was stopped or ended meanwhile.
+fn cut_short() -> ApiError {
+    ApiError::Cancelled("the run ended before it answered; it takes no more requests".into())
+}
+
 fn unix_ms() -> i64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -148,7 +153,7 @@ impl RunPort {
         };
         let wait = async {
             self.tx.send(msg).await.map_err(|_| ended())?;
-            answer.await.map_err(|_| ended())
+            answer.await.map_err(|_| cut_short())
         };
         let acted = tokio::time::timeout(ACT_TIMEOUT, wait)
             .await
@@ -158,7 +163,7 @@ impl RunPort {
                     ACT_TIMEOUT.as_secs()
                 ))
             })??
-            .map_err(ApiError::Internal)?;
+            .map_err(ApiError::internal)?;
         self.stats.act_requests.fetch_add(1, Ordering::Relaxed);
         self.stats
             .act_rows

@@ -2,7 +2,7 @@
 
 use std::sync::Arc;
 
-use super::manager::ApiError;
+use super::error::ApiError;
 
 /// `None`: no token configured, every call is allowed.
 #[derive(Clone, Default)]

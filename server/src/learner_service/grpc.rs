@@ -1,5 +1,6 @@
 //! `gyro.learner.v1.Learner` over gRPC, on the [`Manager`]. The wire contract (fields, errors,
-//! stream semantics) is documented in `proto/proto/gyro/learner/v1/learner.proto`.
+//! stream semantics) is documented in `proto/proto/gyro/learner/v1/learner.proto`; errors are
+//! [`ApiError`]s, turned into statuses by their one mapping (`error.rs`).
 
 use std::pin::Pin;
 use std::sync::atomic::Ordering;
@@ -16,9 +17,12 @@ use tonic::{Request, Response, Status, Streaming};
 
 use super::actors::{check_batch, ActorStats, RunPort};
 use super::auth::Token;
-use super::manager::{ApiError, Manager, RunView, WatchItem};
+use super::error::ApiError;
+use super::manager::Manager;
 use super::spec::RunSpec;
 use super::store::{Status as RunStatus, StoredEvent};
+use super::views::RunView;
+use super::watch::WatchItem;
 
 /// How long StopRun waits for a running run to stop.
 pub const STOP_WAIT: Duration = Duration::from_secs(10);
@@ -48,13 +52,7 @@ impl LearnerService {
             .metadata()
             .get("authorization")
             .map(|v| v.to_str().unwrap_or("\u{0}"));
-        self.token.check(header).map_err(|e| {
-            self.manager
-                .counters
-                .rejected_requests
-                .fetch_add(1, Ordering::Relaxed);
-            status(e)
-        })
+        self.token.check(header).map_err(|e| self.rejected(e))
     }
 
     async fn blocking<T, F>(&self, f: F) -> Result<T, Status>
@@ -65,27 +63,9 @@ impl LearnerService {
         let m = self.manager.clone();
         tokio::task::spawn_blocking(move || f(&m))
             .await
-            .map_err(|e| Status::internal(format!("the call failed: {e}")))?
-            .map_err(|e| {
-                if !matches!(e, ApiError::Internal(_)) {
-                    self.manager
-                        .counters
-                        .rejected_requests
-                        .fetch_add(1, Ordering::Relaxed);
-                }
-                status(e)
-            })
-    }
-}
-
-pub fn status(e: ApiError) -> Status {
-    match e {
-        ApiError::Invalid(m) => Status::invalid_argument(m),
-        ApiError::NotFound(m) => Status::not_found(m),
-        ApiError::Conflict(m) => Status::failed_precondition(m),
-        ApiError::Unauthenticated(m) => Status::unauthenticated(m),
-        ApiError::Unavailable(m) => Status::unavailable(m),
-        ApiError::Internal(m) => Status::internal(m),
+            .map_err(ApiError::from_join)
+            .and_then(|r| r)
+            .map_err(|e| self.rejected(e))
     }
 }
 
@@ -218,7 +198,7 @@ impl Learner for LearnerService {
             self.manager
                 .wait_settled(&id, STOP_WAIT)
                 .await
-                .map_err(status)?
+                .map_err(|e| self.rejected(e))?
         };
         Ok(Response::new(run_to_pb(&run)))
     }
@@ -255,7 +235,7 @@ impl Learner for LearnerService {
         let rx = self
             .manager
             .watch(&req.id, req.after_seq, req.keys, req.follow)
-            .map_err(status)?;
+            .map_err(|e| self.rejected(e))?;
         let stream = ReceiverStream::new(rx).map(|item| {
             Ok(pb::WatchRunResponse {
                 item: Some(match item {
@@ -394,15 +374,15 @@ impl Drop for OpenStream {
 }
 
 impl LearnerService {
-    /// Counts a refused request and turns its error into a status.
+    /// Turns an error into its status ([`ApiError`]'s one mapping), counting a refused request.
     fn rejected(&self, e: ApiError) -> Status {
-        if !matches!(e, ApiError::Internal(_)) {
+        if e.is_rejection() {
             self.manager
                 .counters
                 .rejected_requests
                 .fetch_add(1, Ordering::Relaxed);
         }
-        status(e)
+        Status::from(e)
     }
 
     /// The running run's channel: from memory when it runs, else the store says why not.

@@ -27,8 +27,10 @@
 //! invalid spec, a bad query), 401 `unauthenticated` (a token is configured and a POST lacks
 //! `Authorization: Bearer TOKEN`), 403 `forbidden` (a POST from another origin: browsers send
 //! `Origin`, and pages elsewhere must not drive this server), 404 `not_found`, 409
-//! `failed_precondition` (stopping a finished run), 413 (body over 1 MiB), 415 (a spec that is
-//! not `application/json`), 503 `unavailable`.
+//! `failed_precondition` (stopping a finished run) or `cancelled` (an Act whose run ended before
+//! it answered), 413 (body over 1 MiB), 415 (a spec that is not `application/json`), 503
+//! `unavailable`, 500 `internal` (a bug or a storage failure; logged). The statuses and codes of
+//! the API's errors come from one mapping, [`ApiError::http_status`].
 
 use std::convert::Infallible;
 use std::fmt::Write as _;
@@ -52,10 +54,12 @@ use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 
 use super::auth::Token;
+use super::error::ApiError;
 use super::grpc::STOP_WAIT;
-use super::manager::{ApiError, Manager, WatchItem};
+use super::manager::Manager;
 use super::spec::RunSpec;
 use super::store::Status;
+use super::watch::WatchItem;
 
 /// Largest request body accepted.
 pub const MAX_BODY: usize = 1 << 20;
@@ -92,16 +96,10 @@ impl HttpError {
     }
 }
 
+/// [`ApiError`]'s one mapping to HTTP (`error.rs`).
 impl From<ApiError> for HttpError {
     fn from(e: ApiError) -> Self {
-        let (status, code) = match &e {
-            ApiError::Invalid(_) => (StatusCode::BAD_REQUEST, "invalid_argument"),
-            ApiError::NotFound(_) => (StatusCode::NOT_FOUND, "not_found"),
-            ApiError::Conflict(_) => (StatusCode::CONFLICT, "failed_precondition"),
-            ApiError::Unauthenticated(_) => (StatusCode::UNAUTHORIZED, "unauthenticated"),
-            ApiError::Unavailable(_) => (StatusCode::SERVICE_UNAVAILABLE, "unavailable"),
-            ApiError::Internal(_) => (StatusCode::INTERNAL_SERVER_ERROR, "internal"),
-        };
+        let (status, code) = e.http_status();
         HttpError::new(status, code, e.message())
     }
 }
@@ -180,7 +178,8 @@ where
     let m = state.manager.clone();
     tokio::task::spawn_blocking(move || f(&m))
         .await
-        .map_err(|e| HttpError::from(ApiError::internal(e)))?
+        .map_err(ApiError::from_join)
+        .and_then(|r| r)
         .map_err(HttpError::from)
 }
 

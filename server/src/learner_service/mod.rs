@@ -1,22 +1,38 @@
-//! `learner`: the learner service — run manager, run store, gRPC (`gyro.learner.v1.Learner`)
-//! and HTTP (JSON API, Server-Sent Events, Prometheus, dashboard) in one process.
+//! The learner service — run manager, run store, gRPC (`gyro.learner.v1.Learner`) and HTTP
+//! (JSON API, Server-Sent Events, Prometheus, dashboard) in one process.
 //!
-//! - [`spec`]: a run's spec and its validation into a training plan;
-//! - [`store`]: SQLite (runs and metric events) under `--data DIR`;
-//! - [`manager`]: run threads, cancellation, the queue, watchers, resume after restart;
-//! - [`actors`]: the hand-off of Act and PushTransitions to a run's thread;
-//! - [`grpc`]: the gRPC service; [`http`]: the axum router; [`auth`]: the bearer token.
+//! | module | what |
+//! |---|---|
+//! | [`spec`] | a run's spec and its validation into a training plan |
+//! | [`store`] | SQLite (runs and metric events) under `--data DIR` |
+//! | [`manager`] | the run manager: state, start / stop / get / list, the queue and scheduler, resume after restart |
+//! | [`run_thread`] | a run's thread: preparing and training it, its reports, its metric sink |
+//! | [`watch`] | following a run (WatchRun, SSE): stored backlog, then live events |
+//! | [`policy`] | GetPolicy: the latest checkpoint's files |
+//! | [`views`] | a run as both APIs show it |
+//! | [`error`] | [`ApiError`](error::ApiError) and its one mapping to gRPC statuses and HTTP codes |
+//! | [`actors`] | the hand-off of Act and PushTransitions to a run's thread |
+//! | [`grpc`] | the gRPC service |
+//! | [`http`] | the axum router (JSON API, SSE, `/metrics`, `/healthz`, the dashboard) |
+//! | [`auth`] | the bearer token |
 //!
 //! [`serve`] runs both servers on bound listeners until a shutdown future completes;
-//! [`run`] is the `gyro-server learner` command around it, and `gyro-server up` reuses it.
+//! [`serve_until`] adds the process signals and the grace period
+//! ([`crate::util::shutdown::stop_and_wait`]); [`run`] is the `gyro-server learner` command
+//! around them, and `gyro-server up` reuses them.
 
 pub mod actors;
 pub mod auth;
+pub mod error;
 pub mod grpc;
 pub mod http;
 pub mod manager;
+pub mod policy;
+pub mod run_thread;
 pub mod spec;
 pub mod store;
+pub mod views;
+pub mod watch;
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -28,7 +44,7 @@ use anyhow::Context;
 use clap::Args;
 use gyro_proto::learner::v1::learner_server::LearnerServer;
 use tokio::net::TcpListener;
-use tokio::sync::watch;
+use tokio::sync::watch as stop_watch;
 use tonic::transport::server::TcpIncoming;
 
 use auth::Token;
@@ -146,7 +162,7 @@ where
     };
     let reflection_v1 = reflection().build_v1()?;
     let reflection_v1alpha = reflection().build_v1alpha()?;
-    let (stop_tx, stop_rx) = watch::channel(false);
+    let (stop_tx, stop_rx) = stop_watch::channel(false);
     let stopping = manager.clone();
     tokio::spawn(async move {
         shutdown.await;
@@ -160,7 +176,7 @@ where
             .await;
         stop_tx.send_replace(true);
     });
-    let stopped = |mut rx: watch::Receiver<bool>| async move {
+    let stopped = |mut rx: stop_watch::Receiver<bool>| async move {
         let _ = rx.wait_for(|s| *s).await;
     };
     let service = LearnerService::new(manager.clone(), token.clone());
@@ -197,7 +213,7 @@ pub async fn serve_until<F>(
 where
     F: Future<Output = ()> + Send + 'static,
 {
-    let (tx, rx) = watch::channel(false);
+    let (tx, rx) = stop_watch::channel(false);
     tokio::spawn(async move {
         tokio::select! {
             _ = shutdown => {}

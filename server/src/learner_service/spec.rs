@@ -198,7 +198,8 @@ pub fn plan(spec: &RunSpec, data_dir: &Path) -> Result<Plan, String> {
     if online_steps > 0 && train.num_envs > 4096 {
         return Err("num_envs must be at most 4096 on this server".into());
     }
-    crate::commands::train::build_algorithm(algo, &algo_settings, seed).map_err(|e| format!("{e:#}"))?;
+    crate::commands::train::build_algorithm(algo, &algo_settings, seed)
+        .map_err(|e| format!("{e:#}"))?;
     let filled = RunSpec {
         algo: algo.to_string(),
         dataset: dataset.map(str::to_string),
