@@ -44,12 +44,13 @@ use anyhow::Context;
 use clap::Args;
 use gyro_proto::learner::v1::learner_server::LearnerServer;
 use tokio::net::TcpListener;
-use tokio::sync::watch as stop_watch;
 use tonic::transport::server::TcpIncoming;
 
 use auth::Token;
 use grpc::LearnerService;
 use manager::{Manager, ManagerConfig};
+
+use crate::util::shutdown::{stop_and_wait, stop_channel};
 
 /// Largest gRPC message, in bytes (GetPolicy carries whole networks).
 pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
@@ -162,7 +163,8 @@ where
     };
     let reflection_v1 = reflection().build_v1()?;
     let reflection_v1alpha = reflection().build_v1alpha()?;
-    let (stop_tx, stop_rx) = stop_watch::channel(false);
+    // Both servers stop on one signal, sent once the run manager and health know.
+    let (stop, stopped) = stop_channel();
     let stopping = manager.clone();
     tokio::spawn(async move {
         shutdown.await;
@@ -174,11 +176,8 @@ where
         health
             .set_service_status("", tonic_health::ServingStatus::NotServing)
             .await;
-        stop_tx.send_replace(true);
+        stop.stop();
     });
-    let stopped = |mut rx: stop_watch::Receiver<bool>| async move {
-        let _ = rx.wait_for(|s| *s).await;
-    };
     let service = LearnerService::new(manager.clone(), token.clone());
     let grpc_server = tonic::transport::Server::builder()
         .add_service(health_service)
@@ -191,18 +190,18 @@ where
         )
         .serve_with_incoming_shutdown(
             TcpIncoming::from(grpc).with_nodelay(Some(true)),
-            stopped(stop_rx.clone()),
+            stopped.clone().wait(),
         );
     let app = http::router(manager.clone(), token);
-    let http_server = axum::serve(http, app).with_graceful_shutdown(stopped(stop_rx));
+    let http_server = axum::serve(http, app).with_graceful_shutdown(stopped.wait());
     let (g, h) = tokio::join!(grpc_server, http_server);
     g.context("the gRPC server failed")?;
     h.context("the HTTP server failed")?;
     Ok(())
 }
 
-/// Serves until `shutdown` (or a signal) and then gives open calls and run threads
-/// [`SHUTDOWN_GRACE`] to finish.
+/// Serves until `shutdown` (or Ctrl-C / SIGTERM), gives open calls [`SHUTDOWN_GRACE`] to
+/// finish ([`stop_and_wait`]), then waits as long again for the run threads.
 pub async fn serve_until<F>(
     manager: Arc<Manager>,
     token: Token,
@@ -213,28 +212,11 @@ pub async fn serve_until<F>(
 where
     F: Future<Output = ()> + Send + 'static,
 {
-    let (tx, rx) = stop_watch::channel(false);
-    tokio::spawn(async move {
-        tokio::select! {
-            _ = shutdown => {}
-            _ = crate::util::shutdown::signal() => {}
-        }
-        tx.send_replace(true);
-    });
-    let mut signalled = rx.clone();
-    let mut deadline = rx;
-    let served = tokio::select! {
-        r = serve(manager.clone(), token, grpc, http, async move {
-            let _ = signalled.wait_for(|s| *s).await;
-        }) => r,
-        _ = async move {
-            let _ = deadline.wait_for(|s| *s).await;
-            tokio::time::sleep(SHUTDOWN_GRACE).await;
-        } => {
-            tracing::warn!("open calls did not finish within {SHUTDOWN_GRACE:?}; exiting");
-            Ok(())
-        }
-    };
+    let serving = manager.clone();
+    let served = stop_and_wait(shutdown, SHUTDOWN_GRACE, move |stop| {
+        serve(serving, token, grpc, http, stop.wait())
+    })
+    .await;
     manager.begin_shutdown();
     let joined = tokio::task::spawn_blocking(move || manager.join_runs(SHUTDOWN_GRACE))
         .await

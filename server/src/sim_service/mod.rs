@@ -11,7 +11,8 @@
 //! | `mod.rs` | [`serve`] and [`run`] |
 //!
 //! [`serve`] runs the service on a bound listener until a shutdown future completes; [`run`] is
-//! the `gyro-server sim` command around it.
+//! the `gyro-server sim` command around it (signals and the grace period:
+//! [`crate::util::shutdown::stop_and_wait`]).
 
 mod config;
 mod service;
@@ -28,8 +29,9 @@ use std::time::Duration;
 use anyhow::Context;
 use gyro_proto::sim::v1::simulator_server::SimulatorServer;
 use tokio::net::TcpListener;
-use tokio::sync::watch;
 use tonic::transport::server::TcpIncoming;
+
+use crate::util::shutdown::stop_and_wait;
 
 /// How long `gyro-server sim` waits for open calls to finish after a shutdown signal.
 const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
@@ -97,26 +99,9 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
         let addr = listener.local_addr()?;
         println!("gyro-server sim listening on http://{addr}");
         tracing::info!(%addr, ?config, "sim service ready");
-        let (stop_tx, stop_rx) = watch::channel(false);
-        tokio::spawn(async move {
-            crate::util::shutdown::signal().await;
-            stop_tx.send_replace(true);
-        });
-        let mut stop = stop_rx.clone();
-        let signalled = async move {
-            let _ = stop.wait_for(|s| *s).await;
-        };
-        let mut stop = stop_rx;
-        let deadline = async move {
-            let _ = stop.wait_for(|s| *s).await;
-            tokio::time::sleep(SHUTDOWN_GRACE).await;
-        };
-        tokio::select! {
-            r = serve(listener, config, signalled) => r,
-            _ = deadline => {
-                tracing::warn!("open calls did not finish within {SHUTDOWN_GRACE:?}; exiting");
-                Ok(())
-            }
-        }
+        stop_and_wait(std::future::pending(), SHUTDOWN_GRACE, |stop| {
+            serve(listener, config, stop.wait())
+        })
+        .await
     })
 }
