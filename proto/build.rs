@@ -5,15 +5,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     // SAFETY: build scripts are single-threaded; the variable is read by the code generator below.
     unsafe { std::env::set_var("PROTOC", protoc) };
     let out_dir = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
-    tonic_prost_build::configure()
-        .file_descriptor_set_path(out_dir.join("gyro_descriptor.bin"))
-        .compile_protos(
-            &[
-                "proto/gyro/sim/v1/sim.proto",
-                "proto/gyro/learner/v1/learner.proto",
-            ],
-            &["proto"],
-        )?;
+    // One descriptor set per service, so each server's reflection lists only what it serves.
+    for (proto, descriptor) in [
+        ("proto/gyro/sim/v1/sim.proto", "gyro_sim_descriptor.bin"),
+        (
+            "proto/gyro/learner/v1/learner.proto",
+            "gyro_learner_descriptor.bin",
+        ),
+    ] {
+        tonic_prost_build::configure()
+            .file_descriptor_set_path(out_dir.join(descriptor))
+            .compile_protos(&[proto], &["proto"])?;
+    }
     println!("cargo:rerun-if-changed=proto");
     Ok(())
 }

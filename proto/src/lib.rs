@@ -2,7 +2,8 @@
 //!
 //! - [`sim::v1`]: the batched simulator service `gyro.sim.v1.Simulator`;
 //! - [`learner::v1`]: the learner service `gyro.learner.v1.Learner` (runs, metrics, policies);
-//! - [`FILE_DESCRIPTOR_SET`]: the encoded descriptors, for gRPC reflection.
+//! - [`SIM_FILE_DESCRIPTOR_SET`], [`LEARNER_FILE_DESCRIPTOR_SET`]: each service's encoded
+//!   descriptors, for its server's gRPC reflection.
 
 pub mod sim {
     pub mod v1 {
@@ -16,8 +17,13 @@ pub mod learner {
     }
 }
 
-/// Encoded `FileDescriptorSet` of every .proto in this crate (serve it with tonic-reflection).
-pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("gyro_descriptor");
+/// Encoded `FileDescriptorSet` of `gyro.sim.v1` only (the sim server's reflection).
+pub const SIM_FILE_DESCRIPTOR_SET: &[u8] =
+    tonic::include_file_descriptor_set!("gyro_sim_descriptor");
+
+/// Encoded `FileDescriptorSet` of `gyro.learner.v1` only (the learner server's reflection).
+pub const LEARNER_FILE_DESCRIPTOR_SET: &[u8] =
+    tonic::include_file_descriptor_set!("gyro_learner_descriptor");
 
 #[cfg(test)]
 mod tests {
@@ -43,17 +49,20 @@ mod tests {
         );
     }
 
-    #[test]
-    fn descriptor_set_names_the_service() {
-        let set = prost_types_free_check(super::FILE_DESCRIPTOR_SET);
-        assert!(set, "descriptor set must mention gyro.sim.v1.Simulator");
+    fn mentions(set: &[u8], name: &[u8]) -> bool {
+        set.windows(name.len()).any(|w| w == name)
     }
 
     #[test]
-    fn descriptor_set_names_the_learner_service() {
-        assert!(super::FILE_DESCRIPTOR_SET
-            .windows(b"gyro.learner.v1".len())
-            .any(|w| w == b"gyro.learner.v1"));
+    fn each_descriptor_set_names_its_own_service_only() {
+        let (sim, learner) = (
+            super::SIM_FILE_DESCRIPTOR_SET,
+            super::LEARNER_FILE_DESCRIPTOR_SET,
+        );
+        assert!(mentions(sim, b"gyro.sim.v1") && mentions(sim, b"Simulator"));
+        assert!(!mentions(sim, b"gyro.learner.v1"));
+        assert!(mentions(learner, b"gyro.learner.v1") && mentions(learner, b"Learner"));
+        assert!(!mentions(learner, b"gyro.sim.v1"));
     }
 
     #[test]
@@ -71,9 +80,5 @@ mod tests {
         let z = RunSpec::decode(zero.encode_to_vec().as_slice()).unwrap();
         assert_eq!(a.offline_steps, None);
         assert_eq!(z.offline_steps, Some(0));
-    }
-
-    fn prost_types_free_check(bytes: &[u8]) -> bool {
-        bytes.windows(9).any(|w| w == b"Simulator")
     }
 }

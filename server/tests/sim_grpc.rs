@@ -686,6 +686,13 @@ async fn health_reports_serving_and_reflection_lists_the_services() {
     for want in ["gyro.sim.v1.Simulator", "grpc.health.v1.Health"] {
         assert!(names.iter().any(|n| n == want), "{want} in {names:?}");
     }
+    // Ours lists only what it serves: not the learner's service.
+    if matches!(server, Backend::Spawned(_)) {
+        assert!(
+            !names.iter().any(|n| n.starts_with("gyro.learner")),
+            "{names:?}"
+        );
+    }
     let Some(MessageResponse::FileDescriptorResponse(files)) =
         stream.message().await.unwrap().unwrap().message_response
     else {

@@ -156,9 +156,10 @@ where
 {
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<LearnerServer<LearnerService>>().await;
+    // Reflection lists what this server serves: the learner's own descriptors and health's.
     let reflection = || {
         tonic_reflection::server::Builder::configure()
-            .register_encoded_file_descriptor_set(gyro_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(gyro_proto::LEARNER_FILE_DESCRIPTOR_SET)
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
     };
     let reflection_v1 = reflection().build_v1()?;

@@ -48,9 +48,10 @@ where
     let service = SimService::new(config);
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<SimulatorServer<SimService>>().await;
+    // Reflection lists what this server serves: the simulator's own descriptors and health's.
     let reflection = || {
         tonic_reflection::server::Builder::configure()
-            .register_encoded_file_descriptor_set(gyro_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(gyro_proto::SIM_FILE_DESCRIPTOR_SET)
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
     };
     let reflection_v1 = reflection().build_v1()?;
