@@ -2,7 +2,7 @@
 
 use clap::{Parser, Subcommand};
 // The commands live in the library (src/lib.rs), which the fuzz targets and tests link too.
-use gyro_server::commands::{bench, compare, dataset, health, rollout, train, up};
+use gyro_server::commands::{bench, compare, dataset, eval, health, rollout, train, up};
 use gyro_server::{learner_service, sim_service};
 
 /// The gyroscope simulation-and-training server.
@@ -24,7 +24,7 @@ enum Command {
     /// Run one named scenario with a controller and print its trajectory (441 samples).
     Rollout(rollout::RolloutArgs),
     /// Evaluate a controller with the evaluation protocol (200 seeded trials) and print the metrics.
-    Eval(rollout::EvalArgs),
+    Eval(eval::EvalArgs),
     /// Generate an offline dataset (fl-expert, fl-noisy, random, mixed) as a safetensors file.
     Dataset(dataset::DatasetArgs),
     /// Serve the batched simulator over gRPC (gyro.sim.v1.Simulator, with health and reflection).
@@ -63,8 +63,8 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Up(args) => up::run(args),
-        Command::Rollout(args) => rollout::rollout(args),
-        Command::Eval(args) => rollout::eval(args),
+        Command::Rollout(args) => rollout::run(args),
+        Command::Eval(args) => eval::run(args),
         Command::Bench(cmd) => bench::run(cmd),
         Command::Sim(args) => sim_service::run(args),
         Command::Learner(args) => learner_service::run(args),

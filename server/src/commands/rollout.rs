@@ -1,17 +1,19 @@
-//! `rollout` and `eval`: one scenario trajectory, and the evaluation protocol, for a controller.
+//! `rollout`: one scenario episode with a controller, printed as JSON or CSV (and optionally
+//! drawn as a step-response plot).
 
 use anyhow::{bail, Context};
 use clap::{Args, ValueEnum};
-use gyro_sim::eval::{evaluate, EvalOptions, DEFAULT_EVAL_SEED, DEFAULT_TRIALS};
-use gyro_sim::{EnvConfig, FlController, Policy, Scenario};
+use gyro_sim::{FlController, Policy, Scenario};
 
 use crate::util::envargs::EnvArgs;
 
-/// The controllers these commands can run.
+/// The controllers `rollout` and `eval` can run by name.
 pub fn policy_by_name(name: &str) -> anyhow::Result<Box<dyn Policy>> {
     match name {
         "fl" => Ok(Box::new(FlController::default())),
-        other => bail!("unknown policy `{other}` (known: fl; trained policies arrive with `--checkpoint` once the learner exists)"),
+        other => bail!(
+            "unknown policy `{other}` (known: fl; for a trained run: `eval --checkpoint DIR`)"
+        ),
     }
 }
 
@@ -40,7 +42,7 @@ pub struct RolloutArgs {
     pub env: EnvArgs,
 }
 
-pub fn rollout(args: RolloutArgs) -> anyhow::Result<()> {
+pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
     let scenario = Scenario::by_name(&args.scenario)?;
     let config = args.env.apply(scenario.config.clone())?;
     let mut policy = policy_by_name(&args.policy)?;
@@ -57,90 +59,6 @@ pub fn rollout(args: RolloutArgs) -> anyhow::Result<()> {
     match args.format {
         Format::Json => println!("{}", serde_json::to_string(&traj)?),
         Format::Csv => print!("{}", traj.to_csv()),
-    }
-    Ok(())
-}
-
-#[derive(Args, Debug)]
-pub struct EvalArgs {
-    /// Controller: fl (feedback linearization on the nominal model).
-    #[arg(long, default_value = "fl", conflicts_with = "checkpoint")]
-    pub policy: String,
-    /// Evaluate the trained policy of a run directory (written by `gyro-server train`) instead.
-    #[arg(long, value_name = "DIR")]
-    pub checkpoint: Option<std::path::PathBuf>,
-    /// Number of trials, each from its own seeded initial condition.
-    #[arg(long, default_value_t = DEFAULT_TRIALS)]
-    pub trials: usize,
-    /// Evaluation seed (trial i starts from instance i of this seed).
-    #[arg(long, default_value_t = DEFAULT_EVAL_SEED)]
-    pub seed: u64,
-    /// In-bounds margin [rad].
-    #[arg(long, default_value_t = gyro_sim::eval::DEFAULT_BOUND)]
-    pub bound: f64,
-    /// Threads for stepping the trials (0: all cores).
-    #[arg(long, default_value_t = 1)]
-    pub threads: usize,
-    /// Print JSON: {"trials","success_rate","theta":{…},"phi":{…}}.
-    #[arg(long)]
-    pub json: bool,
-    #[command(flatten)]
-    pub env: EnvArgs,
-}
-
-pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
-    let env = args.env.apply(EnvConfig::default())?;
-    let mut trained_algo: Box<dyn gyro_learner::algo::Algorithm>;
-    let loaded = args
-        .checkpoint
-        .as_deref()
-        .map(crate::commands::train::load_trained)
-        .transpose()?;
-    let mut trained;
-    let mut fl;
-    let policy: &mut dyn Policy = match loaded {
-        Some((algo, run, checkpoint)) => {
-            trained_algo = algo;
-            trained = gyro_learner::algo::AlgoPolicy {
-                algo: trained_algo.as_mut(),
-                rng: gyro_learner::rng::seeded(args.seed ^ 0xE7A1),
-                label: format!("{} ({})", run.algo, checkpoint.display()),
-            };
-            &mut trained
-        }
-        None => {
-            fl = policy_by_name(&args.policy)?;
-            fl.as_mut()
-        }
-    };
-    let options = EvalOptions {
-        env,
-        trials: args.trials,
-        seed: args.seed,
-        bound: args.bound,
-        threads: args.threads,
-    };
-    let report = evaluate(policy, &options)?;
-    if args.json {
-        println!("{}", serde_json::to_string(&report)?);
-    } else {
-        let title = format!(
-            "{} · randomization {} · friction {} · {} · {}",
-            policy.name(),
-            options.env.randomization.name(),
-            options.env.friction.name(),
-            if options.env.legacy_inertia_sign {
-                "legacy inertia sign"
-            } else {
-                "corrected model"
-            },
-            if options.env.saturate_actions {
-                "saturated"
-            } else {
-                "unsaturated"
-            },
-        );
-        print!("{}", report.to_table(&title));
     }
     Ok(())
 }

@@ -1,6 +1,7 @@
 //! `up`: everything on one machine, in one process — the learner service (gRPC and HTTP with the
-//! dashboard) training on the in-process simulator, with a default run so a new user sees
-//! training at once.
+//! dashboard) training on the in-process simulator, with a default TRQAM run (see
+//! [`default_spec`]) so a new user sees training at once. It is `gyro-server learner` plus that
+//! run: the same options, the same store, and interrupted runs resume at the next start.
 
 use std::collections::BTreeMap;
 use std::time::Duration;
@@ -26,59 +27,38 @@ pub struct UpArgs {
     pub duration: f64,
 }
 
-/// The default run: TRQAM when this build has it, else BC, on `fl-noisy` data — the budget of
-/// `scripts/flow_comparison.sh` (2 000 BC pretraining updates, 3 000 offline, 25 000 batched
-/// online steps of 4 environments; 64×2 networks), which reaches ≈ 95 % success in 7–8 min on one
-/// core here (BENCHMARKS.md), with frequent metrics and evaluations so the dashboard's curves
-/// start filling within a minute.
-pub fn default_spec() -> (RunSpec, Option<&'static str>) {
-    let trqam = crate::commands::train::build_algorithm("trqam", &[], 0).is_ok();
-    let mut settings: BTreeMap<String, String> = [
+/// The default run: TRQAM on `fl-noisy` data — the budget of `scripts/flow_comparison.sh`
+/// (2 000 BC pretraining updates, 3 000 offline, 25 000 batched online steps of 4 environments;
+/// 64×2 networks), which reaches ≈ 95 % success in 7–8 min on one core here (BENCHMARKS.md), with
+/// frequent metrics and evaluations so the dashboard's curves start filling within a minute.
+pub fn default_spec() -> RunSpec {
+    let settings: BTreeMap<String, String> = [
         ("eval_every", "2500"),
         ("eval_trials", "20"),
         ("final_eval_trials", "100"),
         ("checkpoint_every", "2500"),
         ("log_every", "25"),
         ("hidden", "64x2"),
+        ("pretrain_steps", "2000"),
+        ("critic_hidden", "64x2"),
+        ("num_envs", "4"),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_string(), v.to_string()))
     .collect();
-    let (algo, offline, online, note) = if trqam {
-        for (k, v) in [
-            ("pretrain_steps", "2000"),
-            ("critic_hidden", "64x2"),
-            ("num_envs", "4"),
-        ] {
-            settings.insert(k.to_string(), v.to_string());
-        }
-        ("trqam", 3_000, 25_000, None)
-    } else {
-        (
-            "bc",
-            3_000,
-            1_000,
-            Some("TRQAM is not built into this server yet"),
-        )
-    };
-    (
-        RunSpec {
-            algo: algo.to_string(),
-            dataset: Some("fl-noisy".to_string()),
-            offline_steps: Some(offline),
-            online_steps: Some(online),
-            seed: Some(0),
-            settings,
-        },
-        note,
-    )
+    RunSpec {
+        algo: "trqam".to_string(),
+        dataset: Some("fl-noisy".to_string()),
+        offline_steps: Some(3_000),
+        online_steps: Some(25_000),
+        seed: Some(0),
+        settings,
+    }
 }
 
 /// Starts the default run unless a run is already queued or running (resumed from last time).
 fn start_default_run(manager: &Manager) -> anyhow::Result<()> {
-    let runs = manager
-        .list()
-        .map_err(|e| anyhow::anyhow!(e.message().to_string()))?;
+    let runs = manager.list()?;
     if let Some(active) = runs
         .iter()
         .find(|r| matches!(r.row.status, Status::Queued | Status::Running))
@@ -89,23 +69,22 @@ fn start_default_run(manager: &Manager) -> anyhow::Result<()> {
         );
         return Ok(());
     }
-    let (spec, note) = default_spec();
+    let spec = default_spec();
     let run = manager
         .start(&spec)
-        .map_err(|e| anyhow::anyhow!("the default run was refused: {}", e.message()))?;
+        .map_err(|e| anyhow::anyhow!("the default run was refused: {e}"))?;
     let pretraining = spec
         .settings
         .get("pretrain_steps")
         .map(|n| format!("{n} pretraining + "))
         .unwrap_or_default();
     println!(
-        "  default run: {} — {} on {}, {pretraining}{} offline + {} online steps{}",
+        "  default run: {} — {} on {}, {pretraining}{} offline + {} online steps",
         run.row.id,
         spec.algo,
         spec.dataset.as_deref().unwrap_or("no dataset"),
         spec.offline_steps.unwrap_or(0),
         spec.online_steps.unwrap_or(0),
-        note.map(|n| format!(" ({n})")).unwrap_or_default()
     );
     Ok(())
 }
@@ -142,8 +121,8 @@ mod tests {
 
     #[test]
     fn the_default_run_is_a_valid_spec_with_pretraining_and_small_networks() {
-        let (spec, note) = default_spec();
-        assert_eq!(spec.algo, "trqam", "{note:?}");
+        let spec = default_spec();
+        assert_eq!(spec.algo, "trqam");
         let plan = crate::learner_service::spec::plan(&spec, std::path::Path::new("/nonexistent"))
             .expect("the default spec plans");
         assert_eq!(plan.train.pretrain_steps, 2_000);
