@@ -2,6 +2,8 @@
 
 use std::process::{Command, Output};
 
+use gyro_test_support::temp_dir;
+
 fn gyro(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_gyro-server"))
         .args(args)
@@ -9,20 +11,24 @@ fn gyro(args: &[&str]) -> Output {
         .expect("gyro-server runs")
 }
 
-fn stdout_json(out: &Output) -> serde_json::Value {
+/// Asserts the command succeeded; shows its stderr when it did not.
+fn assert_ok(out: &Output) {
     assert!(
         out.status.success(),
         "stderr: {}",
         String::from_utf8_lossy(&out.stderr)
     );
+}
+
+fn stdout_json(out: &Output) -> serde_json::Value {
+    assert_ok(out);
     serde_json::from_slice(&out.stdout).expect("stdout is JSON")
 }
 
 #[test]
 fn rollout_prints_the_documented_json_and_draws_a_plot() {
-    let dir = std::env::temp_dir().join(format!("gyro-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let svg = dir.join("step.svg");
+    let dir = temp_dir("cli-rollout");
+    let svg = dir.path().join("step.svg");
     let out = gyro(&[
         "rollout",
         "--policy",
@@ -67,7 +73,6 @@ fn rollout_prints_the_documented_json_and_draws_a_plot() {
     assert!(
         text.starts_with("t,theta,theta_dot,phi,phi_dot,theta_ref,phi_ref,omega,u_theta,u_phi\n")
     );
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -163,8 +168,7 @@ fn bench_sim_reports_steps_per_second_for_both_models() {
 
 #[test]
 fn up_says_what_it_runs_and_stops_when_asked() {
-    let data = std::env::temp_dir().join(format!("gyro-cli-up-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&data);
+    let data = temp_dir("cli-up");
     let started = std::time::Instant::now();
     let out = gyro(&[
         "up",
@@ -175,25 +179,21 @@ fn up_says_what_it_runs_and_stops_when_asked() {
         "--http",
         "127.0.0.1:0",
         "--data",
-        data.to_str().unwrap(),
+        data.path().to_str().unwrap(),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_ok(&out);
     let text = String::from_utf8(out.stdout).unwrap();
     assert!(text.contains("dashboard: http://127.0.0.1:"), "{text}");
     assert!(text.contains("default run: run-1"), "{text}");
     assert!(text.contains("stopping after 0.5 s"), "{text}");
     assert!(started.elapsed().as_secs() < 10, "the run stops promptly");
-    assert!(data.join("runs.sqlite").is_file());
-    std::fs::remove_dir_all(&data).ok();
+    assert!(data.path().join("runs.sqlite").is_file());
 }
 
 #[test]
 fn dataset_writes_a_safetensors_file_readable_without_rust() {
-    let path = std::env::temp_dir().join(format!("gyro-ds-{}.safetensors", std::process::id()));
+    let dir = temp_dir("cli-dataset");
+    let path = dir.path().join("mixed.safetensors");
     let out = gyro(&[
         "dataset",
         "--preset",
@@ -203,11 +203,7 @@ fn dataset_writes_a_safetensors_file_readable_without_rust() {
         "-o",
         path.to_str().unwrap(),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_ok(&out);
     // The safetensors layout: 8-byte little-endian header length, then a JSON header.
     let bytes = std::fs::read(&path).unwrap();
     let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
@@ -239,9 +235,8 @@ fn dataset_writes_a_safetensors_file_readable_without_rust() {
 
 #[test]
 fn train_writes_a_complete_run_directory_and_rejects_bad_settings() {
-    let dir = std::env::temp_dir().join(format!("gyro-train-cli-{}", std::process::id()));
-    let ds = dir.join("tiny.safetensors");
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = temp_dir("cli-train");
+    let ds = dir.path().join("tiny.safetensors");
     assert!(gyro(&[
         "dataset",
         "--preset",
@@ -253,7 +248,7 @@ fn train_writes_a_complete_run_directory_and_rejects_bad_settings() {
     ])
     .status
     .success());
-    let out_dir = dir.join("run");
+    let out_dir = dir.path().join("run");
     let out = gyro(&[
         "train",
         "--algo",
@@ -273,11 +268,7 @@ fn train_writes_a_complete_run_directory_and_rejects_bad_settings() {
         "checkpoint_every=10",
         "log_every=10",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_ok(&out);
     for f in [
         "metrics.jsonl",
         "report.json",
@@ -347,13 +338,12 @@ fn train_writes_a_complete_run_directory_and_rejects_bad_settings() {
         assert_eq!(out.status.code(), Some(2), "{bad:?}: {stderr}");
         assert!(!stderr.contains("panicked"), "{stderr}");
     }
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
 fn train_online_from_scratch_under_randomization_records_it_and_env_steps() {
-    let dir = std::env::temp_dir().join(format!("gyro-train-rand-{}", std::process::id()));
-    let out_dir = dir.join("run");
+    let dir = temp_dir("cli-train-rand");
+    let out_dir = dir.path().join("run");
     let common = [
         "train",
         "--algo",
@@ -378,11 +368,7 @@ fn train_online_from_scratch_under_randomization_records_it_and_env_steps() {
     let mut args = common.to_vec();
     args.extend(["--randomization", "report"]);
     let out = gyro(&args);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_ok(&out);
     let run: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out_dir.join("run.json")).unwrap()).unwrap();
     assert_eq!(run["train"]["env"]["randomization"], "report");
@@ -406,5 +392,5 @@ fn train_online_from_scratch_under_randomization_records_it_and_env_steps() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{stderr}");
     assert!(stderr.contains("wobbly"), "{stderr}");
-    std::fs::remove_dir_all(&dir).ok();
 }
+

@@ -5,20 +5,15 @@
 //! Runs are tiny (16×2 networks, batches of 16, 20-episode datasets, 2 evaluation trials) so
 //! the whole file takes seconds.
 
-use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::sync::mpsc;
-use std::sync::{Arc, Mutex, OnceLock};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use gyro_proto::learner::v1::{self as pb, learner_client::LearnerClient};
-use http_body_util::{BodyExt, Full};
-use hyper::body::Bytes;
-use hyper_util::rt::TokioIo;
+use gyro_proto::learner::v1 as pb;
+use gyro_test_support::{learner, temp_dir, workspace_binary, Learner, Spawn, SseEvent};
 use serde_json::{json, Value};
-use tonic::transport::Channel;
 use tonic::Code;
+
+const GYRO_SERVER: &str = env!("CARGO_BIN_EXE_gyro-server");
 
 const TINY: &[(&str, &str)] = &[
     ("hidden", "16x2"),
@@ -44,129 +39,8 @@ fn tiny_set_args(extra: &[&str]) -> Vec<String> {
     v
 }
 
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("gyro-learner-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-/// A `gyro-server` child (learner or up), killed when dropped.
-struct Server {
-    child: Child,
-    /// `http://127.0.0.1:PORT` of the gRPC service.
-    grpc: String,
-    /// `127.0.0.1:PORT` of the HTTP server.
-    http: String,
-    /// Every stdout line so far.
-    lines: Arc<Mutex<Vec<String>>>,
-}
-
-impl Server {
-    fn learner(data: &Path, extra: &[&str]) -> Server {
-        Server::learner_on(data, "127.0.0.1:0", extra)
-    }
-
-    fn learner_on(data: &Path, listen: &str, extra: &[&str]) -> Server {
-        let mut args = vec!["learner", "--listen", listen, "--http", "127.0.0.1:0"];
-        args.extend(["--data", data.to_str().unwrap()]);
-        args.extend(extra);
-        Server::spawn(&args)
-    }
-
-    fn spawn(args: &[&str]) -> Server {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_gyro-server"))
-            .args(args)
-            .env("RUST_LOG", "warn")
-            .env_remove("GYRO_TOKEN")
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("gyro-server starts");
-        let stdout = child.stdout.take().unwrap();
-        let lines = Arc::new(Mutex::new(Vec::new()));
-        let (tx, rx) = mpsc::channel();
-        let store = lines.clone();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-                store.lock().unwrap().push(line.clone());
-                let _ = tx.send(line);
-            }
-        });
-        let (mut grpc, mut http, mut dashboard) = (None, None, false);
-        let deadline = Instant::now() + Duration::from_secs(60);
-        while !dashboard {
-            let left = deadline.saturating_duration_since(Instant::now());
-            let line = rx
-                .recv_timeout(left)
-                .unwrap_or_else(|_| panic!("no listening lines from {args:?}: {lines:?}"));
-            if let Some(a) = line.strip_prefix("learner grpc listening on ") {
-                grpc = Some(a.to_string());
-            }
-            if let Some(a) = line.strip_prefix("learner http listening on http://") {
-                http = Some(a.to_string());
-            }
-            dashboard = line.starts_with("dashboard: ");
-        }
-        Server {
-            child,
-            grpc: grpc.unwrap(),
-            http: http.unwrap(),
-            lines,
-        }
-    }
-
-    fn grpc_port(&self) -> &str {
-        self.grpc.rsplit(':').next().unwrap()
-    }
-
-    async fn client(&self) -> LearnerClient<Channel> {
-        let channel = Channel::from_shared(self.grpc.clone())
-            .unwrap()
-            .connect()
-            .await
-            .expect("connects");
-        LearnerClient::new(channel)
-    }
-
-    fn printed(&self) -> Vec<String> {
-        self.lines.lock().unwrap().clone()
-    }
-
-    /// SIGKILL, no chance to clean up.
-    fn kill(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        self.kill();
-    }
-}
-
-/// The `gyroctl` binary of this workspace, built once (next to gyro-server, same profile).
-fn gyroctl_binary() -> PathBuf {
-    static BIN: OnceLock<PathBuf> = OnceLock::new();
-    BIN.get_or_init(|| {
-        let server = PathBuf::from(env!("CARGO_BIN_EXE_gyro-server"));
-        let dir = server.parent().unwrap().to_path_buf();
-        let mut build = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
-        build
-            .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
-            .args(["build", "-q", "-p", "gyroctl", "--bin", "gyroctl"]);
-        if dir.file_name().is_some_and(|n| n == "release") {
-            build.arg("--release");
-        }
-        assert!(
-            build.status().expect("cargo runs").success(),
-            "building gyroctl failed"
-        );
-        dir.join("gyroctl")
-    })
-    .clone()
+fn gyroctl_binary() -> std::path::PathBuf {
+    workspace_binary("gyroctl", "gyroctl")
 }
 
 struct Ctl {
@@ -175,7 +49,7 @@ struct Ctl {
     stderr: String,
 }
 
-fn gyroctl(server: &Server, args: &[&str]) -> Ctl {
+fn gyroctl(server: &Learner, args: &[&str]) -> Ctl {
     let out = Command::new(gyroctl_binary())
         .args(["--learner", &server.grpc])
         .args(args)
@@ -194,152 +68,15 @@ fn ok_json(c: &Ctl) -> Value {
     serde_json::from_str(c.stdout.trim()).unwrap_or_else(|e| panic!("{e}: {}", c.stdout))
 }
 
-struct Reply {
-    status: u16,
-    headers: hyper::HeaderMap,
-    body: String,
-}
-
-impl Reply {
-    fn json(&self) -> Value {
-        serde_json::from_str(&self.body).unwrap_or_else(|e| panic!("{e}: {}", self.body))
-    }
-}
-
-async fn open(host: &str) -> hyper::client::conn::http1::SendRequest<Full<Bytes>> {
-    let stream = tokio::net::TcpStream::connect(host)
-        .await
-        .expect("connects");
-    let (sender, conn) = hyper::client::conn::http1::handshake(TokioIo::new(stream))
-        .await
-        .expect("handshake");
-    tokio::spawn(conn);
-    sender
-}
-
-fn request(
-    host: &str,
-    method: &str,
-    path: &str,
-    headers: &[(&str, &str)],
-    body: &[u8],
-) -> hyper::Request<Full<Bytes>> {
-    let mut req = hyper::Request::builder()
-        .method(method)
-        .uri(path)
-        .header("host", host);
-    for (k, v) in headers {
-        req = req.header(*k, *v);
-    }
-    req.body(Full::new(Bytes::copy_from_slice(body))).unwrap()
-}
-
-/// One HTTP/1.1 request on a fresh connection.
-async fn http(
-    s: &Server,
-    method: &str,
-    path: &str,
-    headers: &[(&str, &str)],
-    body: &[u8],
-) -> Reply {
-    let mut sender = open(&s.http).await;
-    let resp = sender
-        .send_request(request(&s.http, method, path, headers, body))
-        .await
-        .expect("a response");
-    let status = resp.status().as_u16();
-    let headers = resp.headers().clone();
-    let body = resp.into_body().collect().await.expect("a body").to_bytes();
-    Reply {
-        status,
-        headers,
-        body: String::from_utf8_lossy(&body).into_owned(),
-    }
-}
-
-async fn get(s: &Server, path: &str) -> Reply {
-    http(s, "GET", path, &[], b"").await
-}
-
-async fn post_json(s: &Server, path: &str, token: Option<&str>, body: &Value) -> Reply {
-    let auth = token.map(|t| format!("Bearer {t}"));
-    let mut h = vec![("content-type", "application/json")];
-    if let Some(a) = &auth {
-        h.push(("authorization", a));
-    }
-    http(s, "POST", path, &h, body.to_string().as_bytes()).await
-}
-
-#[derive(Debug, Clone)]
-struct Sse {
-    event: String,
-    id: Option<String>,
-    data: String,
-}
-
-/// Reads Server-Sent Events until the stream ends (or `timeout`).
-async fn sse(
-    s: &Server,
-    path: &str,
-    headers: &[(&str, &str)],
-    timeout: Duration,
-) -> (u16, Vec<Sse>) {
-    let mut sender = open(&s.http).await;
-    let resp = sender
-        .send_request(request(&s.http, "GET", path, headers, b""))
-        .await
-        .expect("a response");
-    let status = resp.status().as_u16();
-    if status == 200 {
-        assert_eq!(resp.headers()["content-type"], "text/event-stream");
-    }
-    let mut body = resp.into_body();
-    let mut text = String::new();
-    let read = async {
-        while let Some(frame) = body.frame().await {
-            if let Ok(data) = frame.expect("a frame").into_data() {
-                text.push_str(&String::from_utf8_lossy(&data));
-            }
-        }
-    };
-    tokio::time::timeout(timeout, read)
-        .await
-        .expect("the event stream ends in time");
-    let events = text
-        .split("\n\n")
-        .filter_map(|block| {
-            let mut e = Sse {
-                event: "message".into(),
-                id: None,
-                data: String::new(),
-            };
-            let mut any = false;
-            for line in block.lines() {
-                if let Some(v) = line.strip_prefix("event: ") {
-                    e.event = v.to_string();
-                    any = true;
-                } else if let Some(v) = line.strip_prefix("id: ") {
-                    e.id = Some(v.to_string());
-                } else if let Some(v) = line.strip_prefix("data: ") {
-                    e.data.push_str(v);
-                    any = true;
-                }
-            }
-            any.then_some(e)
-        })
-        .collect();
-    (status, events)
-}
-
 async fn wait_for_run(
-    s: &Server,
+    s: &Learner,
     id: &str,
     timeout: Duration,
     done: impl Fn(&Value) -> bool,
 ) -> Value {
     let deadline = Instant::now() + timeout;
     loop {
-        let run = get(s, &format!("/api/runs/{id}")).await.json();
+        let run = s.api().get(&format!("/api/runs/{id}")).await.json();
         if done(&run) {
             return run;
         }
@@ -358,8 +95,11 @@ fn terminal(run: &Value) -> bool {
     )
 }
 
-async fn all_events(s: &Server, id: &str) -> Vec<Value> {
-    let r = get(s, &format!("/api/runs/{id}/metrics?limit=100000")).await;
+async fn all_events(s: &Learner, id: &str) -> Vec<Value> {
+    let r = s
+        .api()
+        .get(&format!("/api/runs/{id}/metrics?limit=100000"))
+        .await;
     assert_eq!(r.status, 200, "{}", r.body);
     r.json()["events"].as_array().unwrap().clone()
 }
@@ -374,8 +114,9 @@ fn loss_steps(events: &[Value]) -> Vec<u64> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn gyroctl_starts_watches_shows_and_lists_a_run_and_its_policy_is_served() {
-    let data = temp_dir("ctl");
-    let server = Server::learner(&data, &[]);
+    let tmp = temp_dir("learner-ctl");
+    let data = tmp.path();
+    let server = learner(GYRO_SERVER, data, &[]);
     let mut args = vec![
         "runs",
         "start",
@@ -487,19 +228,19 @@ async fn gyroctl_starts_watches_shows_and_lists_a_run_and_its_policy_is_served()
         .unwrap()
         .into_inner();
     assert!(same.unchanged && same.files.is_empty());
-    std::fs::remove_dir_all(&data).ok();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn http_api_runs_a_run_with_resumable_events_prometheus_and_the_dashboard() {
-    let data = temp_dir("http");
-    let server = Server::learner(&data, &[]);
-    let health = get(&server, "/healthz").await;
+    let tmp = temp_dir("learner-http");
+    let data = tmp.path();
+    let server = learner(GYRO_SERVER, data, &[]);
+    let health = server.api().get("/healthz").await;
     assert_eq!(
         (health.status, health.json()["status"].clone()),
         (200, json!("ok"))
     );
-    let page = get(&server, "/").await;
+    let page = server.api().get("/").await;
     assert_eq!(page.status, 200);
     assert!(page.headers["content-type"]
         .to_str()
@@ -522,7 +263,7 @@ async fn http_api_runs_a_run_with_resumable_events_prometheus_and_the_dashboard(
         "algo": "bc", "dataset": "fl-noisy", "offline_steps": 300, "seed": 1,
         "settings": tiny_settings(&[("checkpoint_every", "100"), ("eval_every", "100")]),
     });
-    let created = post_json(&server, "/api/runs", None, &spec).await;
+    let created = server.api().post_json("/api/runs", None, &spec).await;
     assert_eq!(created.status, 201, "{}", created.body);
     let run = created.json();
     let id = run["id"].as_str().unwrap().to_string();
@@ -530,19 +271,20 @@ async fn http_api_runs_a_run_with_resumable_events_prometheus_and_the_dashboard(
 
     // The whole stream: run state first, metric events with their sequence numbers as SSE ids,
     // the final state, then `end`.
-    let (status, events) = sse(
-        &server,
-        &format!("/api/runs/{id}/events"),
-        &[],
-        Duration::from_secs(60),
-    )
-    .await;
+    let (status, events) = server
+        .api()
+        .sse(
+            &format!("/api/runs/{id}/events"),
+            &[],
+            Duration::from_secs(60),
+        )
+        .await;
     assert_eq!(status, 200);
     assert_eq!(events.first().unwrap().event, "run");
     assert_eq!(events.last().unwrap().event, "end");
     let final_run: Value = serde_json::from_str(&events[events.len() - 2].data).unwrap();
     assert_eq!(final_run["status"], "finished");
-    let metric: Vec<&Sse> = events.iter().filter(|e| e.event == "metric").collect();
+    let metric: Vec<&SseEvent> = events.iter().filter(|e| e.event == "metric").collect();
     let ids: Vec<u64> = metric
         .iter()
         .map(|e| e.id.as_ref().unwrap().parse().unwrap())
@@ -558,13 +300,14 @@ async fn http_api_runs_a_run_with_resumable_events_prometheus_and_the_dashboard(
 
     // Resume with Last-Event-ID: exactly the events after it.
     let half = ids.len() / 2;
-    let (_, rest) = sse(
-        &server,
-        &format!("/api/runs/{id}/events"),
-        &[("last-event-id", &half.to_string())],
-        Duration::from_secs(30),
-    )
-    .await;
+    let (_, rest) = server
+        .api()
+        .sse(
+            &format!("/api/runs/{id}/events"),
+            &[("last-event-id", &half.to_string())],
+            Duration::from_secs(30),
+        )
+        .await;
     let rest_ids: Vec<u64> = rest
         .iter()
         .filter_map(|e| e.id.as_ref())
@@ -573,17 +316,18 @@ async fn http_api_runs_a_run_with_resumable_events_prometheus_and_the_dashboard(
     assert_eq!(rest_ids, ids[half..].to_vec());
 
     // The stored metrics, filtered by key; and the REST views.
-    let losses = get(
-        &server,
-        &format!("/api/runs/{id}/metrics?key=train/bc_loss"),
-    )
-    .await
-    .json();
+    let losses = server
+        .api()
+        .get(&format!("/api/runs/{id}/metrics?key=train/bc_loss"))
+        .await
+        .json();
     assert_eq!(
         loss_steps(losses["events"].as_array().unwrap()),
         (1..=30).map(|i| i * 10).collect::<Vec<_>>()
     );
-    let page2 = get(&server, &format!("/api/runs/{id}/metrics?after=5&limit=3"))
+    let page2 = server
+        .api()
+        .get(&format!("/api/runs/{id}/metrics?after=5&limit=3"))
         .await
         .json();
     let seqs: Vec<u64> = page2["events"]
@@ -593,15 +337,15 @@ async fn http_api_runs_a_run_with_resumable_events_prometheus_and_the_dashboard(
         .map(|e| e["seq"].as_u64().unwrap())
         .collect();
     assert_eq!(seqs, [6, 7, 8]);
-    let shown = get(&server, &format!("/api/runs/{id}")).await.json();
+    let shown = server.api().get(&format!("/api/runs/{id}")).await.json();
     assert_eq!(
         (shown["status"].clone(), shown["step"].clone()),
         (json!("finished"), json!(300))
     );
-    let list = get(&server, "/api/runs").await.json();
+    let list = server.api().get("/api/runs").await.json();
     assert_eq!(list["runs"][0]["id"], json!(id));
 
-    let prom = get(&server, "/metrics").await;
+    let prom = server.api().get("/metrics").await;
     assert_eq!(prom.status, 200);
     assert!(prom.headers["content-type"]
         .to_str()
@@ -637,19 +381,19 @@ async fn http_api_runs_a_run_with_resumable_events_prometheus_and_the_dashboard(
             "unparsable sample {l}"
         );
     }
-    std::fs::remove_dir_all(&data).ok();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_sigkilled_learner_resumes_its_run_from_the_checkpoint_without_losing_metrics() {
-    let data = temp_dir("kill");
+    let tmp = temp_dir("learner-kill");
+    let data = tmp.path();
     let gyroctl = gyroctl_binary();
-    let mut server = Server::learner(&data, &[]);
+    let mut server = learner(GYRO_SERVER, data, &[]);
     let spec = json!({
         "algo": "bc", "dataset": "fl-noisy", "offline_steps": 6000, "seed": 7,
         "settings": tiny_settings(&[("checkpoint_every", "100"), ("eval_every", "2000")]),
     });
-    let created = post_json(&server, "/api/runs", None, &spec).await;
+    let created = server.api().post_json("/api/runs", None, &spec).await;
     assert_eq!(created.status, 201, "{}", created.body);
     let id = created.json()["id"].as_str().unwrap().to_string();
     // A watching gyroctl that has to survive the restart (it reconnects to the same address).
@@ -706,15 +450,25 @@ async fn a_sigkilled_learner_resumes_its_run_from_the_checkpoint_without_losing_
         "{checkpoint}"
     );
 
-    let port = server.grpc_port().to_string();
-    let restarted = Server::learner_on(&data, &format!("127.0.0.1:{port}"), &[]);
+    // Restarted on the same gRPC address, so the watching gyroctl reconnects to it.
+    let listen = format!("127.0.0.1:{}", server.grpc_port());
+    let restarted = Learner::start(Spawn::new(GYRO_SERVER).args([
+        "learner",
+        "--listen",
+        &listen,
+        "--http",
+        "127.0.0.1:0",
+        "--data",
+        data.to_str().unwrap(),
+    ]));
     assert!(
         restarted
-            .printed()
+            .process
+            .lines()
             .iter()
             .any(|l| l.contains(&format!("resuming {id}"))),
         "{:?}",
-        restarted.printed()
+        restarted.process.lines()
     );
     let run = wait_for_run(&restarted, &id, Duration::from_secs(90), terminal).await;
     assert_eq!(run["status"], "finished", "{run}");
@@ -772,54 +526,62 @@ async fn a_sigkilled_learner_resumes_its_run_from_the_checkpoint_without_losing_
         .map(|l| l["event"]["step"].as_u64().unwrap())
         .collect();
     assert_eq!(watched_steps.len(), 600, "the watcher saw every step");
-    std::fs::remove_dir_all(&data).ok();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_input_on_every_boundary_is_refused_and_harms_nothing() {
-    let data = temp_dir("bad");
-    let server = Server::learner(&data, &["--token", "s3cret"]);
+    let tmp = temp_dir("learner-bad");
+    let data = tmp.path();
+    let server = learner(GYRO_SERVER, data, &["--token", "s3cret"]);
     let good = json!({
         "algo": "bc", "dataset": "fl-noisy", "offline_steps": 400,
         "settings": tiny_settings(&[("checkpoint_every", "100"), ("eval_every", "0")]),
     });
-    let created = post_json(&server, "/api/runs", Some("s3cret"), &good).await;
+    let created = server
+        .api()
+        .post_json("/api/runs", Some("s3cret"), &good)
+        .await;
     assert_eq!(created.status, 201, "{}", created.body);
     let id = created.json()["id"].as_str().unwrap().to_string();
 
     // HTTP: tokens.
     for token in [None, Some("wrong"), Some("s3cret2")] {
-        let r = post_json(&server, "/api/runs", token, &good).await;
+        let r = server.api().post_json("/api/runs", token, &good).await;
         assert_eq!(r.status, 401, "{token:?}: {}", r.body);
         assert_eq!(r.json()["code"], "unauthenticated");
         assert_eq!(r.headers["www-authenticate"], "Bearer");
     }
-    let basic = http(
-        &server,
-        "POST",
-        "/api/runs",
-        &[
-            ("authorization", "Basic s3cret"),
-            ("content-type", "application/json"),
-        ],
-        good.to_string().as_bytes(),
-    )
-    .await;
+    let basic = server
+        .api()
+        .request(
+            "POST",
+            "/api/runs",
+            &[
+                ("authorization", "Basic s3cret"),
+                ("content-type", "application/json"),
+            ],
+            good.to_string().as_bytes(),
+        )
+        .await;
     assert_eq!(basic.status, 401);
-    let stop = http(&server, "POST", &format!("/api/runs/{id}/stop"), &[], b"").await;
+    let stop = server
+        .api()
+        .request("POST", &format!("/api/runs/{id}/stop"), &[], b"")
+        .await;
     assert_eq!(stop.status, 401, "stopping needs the token too");
     let auth = [
         ("authorization", "Bearer s3cret"),
         ("content-type", "application/json"),
     ];
-    let cross = http(
-        &server,
-        "POST",
-        "/api/runs",
-        &[auth[0], auth[1], ("origin", "http://evil.example")],
-        good.to_string().as_bytes(),
-    )
-    .await;
+    let cross = server
+        .api()
+        .request(
+            "POST",
+            "/api/runs",
+            &[auth[0], auth[1], ("origin", "http://evil.example")],
+            good.to_string().as_bytes(),
+        )
+        .await;
     assert_eq!(cross.status, 403);
 
     // HTTP: bodies.
@@ -846,7 +608,7 @@ async fn bad_input_on_every_boundary_is_refused_and_harms_nothing() {
         ),
     ];
     for (body, status, needle) in bodies {
-        let r = http(&server, "POST", "/api/runs", &auth, body).await;
+        let r = server.api().request("POST", "/api/runs", &auth, body).await;
         assert_eq!(
             r.status,
             status,
@@ -860,18 +622,21 @@ async fn bad_input_on_every_boundary_is_refused_and_harms_nothing() {
             r.body
         );
     }
-    let text = http(
-        &server,
-        "POST",
-        "/api/runs",
-        &[auth[0], ("content-type", "text/plain")],
-        good.to_string().as_bytes(),
-    )
-    .await;
+    let text = server
+        .api()
+        .request(
+            "POST",
+            "/api/runs",
+            &[auth[0], ("content-type", "text/plain")],
+            good.to_string().as_bytes(),
+        )
+        .await;
     assert_eq!(text.status, 415);
     let huge = vec![b' '; 2 << 20];
     assert_eq!(
-        http(&server, "POST", "/api/runs", &auth, &huge)
+        server
+            .api()
+            .request("POST", "/api/runs", &auth, &huge)
             .await
             .status,
         413
@@ -887,26 +652,35 @@ async fn bad_input_on_every_boundary_is_refused_and_harms_nothing() {
         "/api/runs/run-999/events",
         "/nowhere",
     ] {
-        let r = get(&server, path).await;
+        let r = server.api().get(path).await;
         assert_eq!(r.status, 404, "{path}: {}", r.body);
         assert_eq!(r.json()["code"], "not_found");
     }
-    let r = http(&server, "POST", "/api/runs/run-999/stop", &auth, b"").await;
+    let r = server
+        .api()
+        .request("POST", "/api/runs/run-999/stop", &auth, b"")
+        .await;
     assert_eq!(r.status, 404);
     for q in ["limit=0", "limit=x", "bogus=1", "after=-1"] {
-        let r = get(&server, &format!("/api/runs/{id}/metrics?{q}")).await;
+        let r = server
+            .api()
+            .get(&format!("/api/runs/{id}/metrics?{q}"))
+            .await;
         assert_eq!(r.status, 400, "{q}: {}", r.body);
     }
-    let (status, _) = sse(
-        &server,
-        &format!("/api/runs/{id}/events"),
-        &[("last-event-id", "abc")],
-        Duration::from_secs(5),
-    )
-    .await;
+    let (status, _) = server
+        .api()
+        .sse(
+            &format!("/api/runs/{id}/events"),
+            &[("last-event-id", "abc")],
+            Duration::from_secs(5),
+        )
+        .await;
     assert_eq!(status, 400);
     assert_eq!(
-        http(&server, "DELETE", "/api/runs", &auth, b"")
+        server
+            .api()
+            .request("DELETE", "/api/runs", &auth, b"")
             .await
             .status,
         405
@@ -1044,7 +818,7 @@ async fn bad_input_on_every_boundary_is_refused_and_harms_nothing() {
         let mut buf = [0u8; 256];
         let _ = tokio::time::timeout(Duration::from_secs(2), s.read(&mut buf)).await;
     }
-    assert_eq!(get(&server, "/healthz").await.status, 200);
+    assert_eq!(server.api().get("/healthz").await.status, 200);
 
     // None of it touched the good run, and no run was created by a refused request.
     let run = wait_for_run(&server, &id, Duration::from_secs(60), terminal).await;
@@ -1053,9 +827,9 @@ async fn bad_input_on_every_boundary_is_refused_and_harms_nothing() {
         loss_steps(&all_events(&server, &id).await),
         (1..=40).map(|i| i * 10).collect::<Vec<_>>()
     );
-    let runs = get(&server, "/api/runs").await.json();
+    let runs = server.api().get("/api/runs").await.json();
     assert_eq!(runs["runs"].as_array().unwrap().len(), 1, "{runs}");
-    let prom = get(&server, "/metrics").await.body;
+    let prom = server.api().get("/metrics").await.body;
     let rejected: u64 = prom
         .lines()
         .find_map(|l| l.strip_prefix("gyro_rejected_requests_total "))
@@ -1063,13 +837,13 @@ async fn bad_input_on_every_boundary_is_refused_and_harms_nothing() {
         .parse()
         .unwrap();
     assert!(rejected >= 30, "{rejected}");
-    std::fs::remove_dir_all(&data).ok();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn runs_queue_behind_max_runs_and_stop_cleanly() {
-    let data = temp_dir("queue");
-    let server = Server::learner(&data, &["--max-runs", "1"]);
+    let tmp = temp_dir("learner-queue");
+    let data = tmp.path();
+    let server = learner(GYRO_SERVER, data, &["--max-runs", "1"]);
     let long = json!({
         "algo": "bc", "dataset": "fl-noisy", "offline_steps": 1_000_000,
         "settings": tiny_settings(&[("checkpoint_every", "50"), ("eval_every", "0")]),
@@ -1078,9 +852,21 @@ async fn runs_queue_behind_max_runs_and_stop_cleanly() {
         "algo": "bc", "dataset": "fl-noisy", "offline_steps": 100,
         "settings": tiny_settings(&[("checkpoint_every", "0"), ("eval_every", "0")]),
     });
-    let a = post_json(&server, "/api/runs", None, &long).await.json();
-    let b = post_json(&server, "/api/runs", None, &short).await.json();
-    let c = post_json(&server, "/api/runs", None, &short).await.json();
+    let a = server
+        .api()
+        .post_json("/api/runs", None, &long)
+        .await
+        .json();
+    let b = server
+        .api()
+        .post_json("/api/runs", None, &short)
+        .await
+        .json();
+    let c = server
+        .api()
+        .post_json("/api/runs", None, &short)
+        .await
+        .json();
     assert_eq!(a["status"], "running");
     assert_eq!(
         (b["status"].clone(), c["status"].clone()),
@@ -1102,7 +888,10 @@ async fn runs_queue_behind_max_runs_and_stop_cleanly() {
         .await
         .unwrap_err();
     assert_eq!(e.code(), Code::FailedPrecondition);
-    let stopped = post_json(&server, &format!("/api/runs/{c}/stop"), None, &json!({})).await;
+    let stopped = server
+        .api()
+        .post_json(&format!("/api/runs/{c}/stop"), None, &json!({}))
+        .await;
     assert_eq!(
         (stopped.status, stopped.json()["status"].clone()),
         (200, json!("stopped"))
@@ -1135,7 +924,9 @@ async fn runs_queue_behind_max_runs_and_stop_cleanly() {
     let done = wait_for_run(&server, b, Duration::from_secs(60), terminal).await;
     assert_eq!(done["status"], "finished", "{done}");
     assert_eq!(
-        post_json(&server, &format!("/api/runs/{b}/stop"), None, &json!({}))
+        server
+            .api()
+            .post_json(&format!("/api/runs/{b}/stop"), None, &json!({}))
             .await
             .status,
         409
@@ -1150,12 +941,12 @@ async fn runs_queue_behind_max_runs_and_stop_cleanly() {
     );
     let c_events = all_events(&server, c).await;
     assert!(c_events.is_empty());
-    std::fs::remove_dir_all(&data).ok();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn up_serves_the_dashboard_and_starts_one_default_run() {
-    let data = temp_dir("up");
+    let tmp = temp_dir("learner-up");
+    let data = tmp.path();
     let args = [
         "up",
         "--listen",
@@ -1165,8 +956,8 @@ async fn up_serves_the_dashboard_and_starts_one_default_run() {
         "--data",
         data.to_str().unwrap(),
     ];
-    let mut up = Server::spawn(&args);
-    let printed = up.printed().join("\n");
+    let mut up = Learner::start(Spawn::new(GYRO_SERVER).args(args));
+    let printed = up.process.lines().join("\n");
     assert!(
         printed.contains(&format!("dashboard: http://{}/", up.http)),
         "{printed}"
@@ -1179,9 +970,9 @@ async fn up_serves_the_dashboard_and_starts_one_default_run() {
         default.contains("fl-noisy") && (default.contains("trqam") || default.contains("bc")),
         "{default}"
     );
-    let page = get(&up, "/").await;
+    let page = up.api().get("/").await;
     assert!(page.status == 200 && page.body.contains("<canvas"));
-    let runs = get(&up, "/api/runs").await.json();
+    let runs = up.api().get("/api/runs").await.json();
     let runs = runs["runs"].as_array().unwrap();
     assert_eq!(runs.len(), 1);
     assert!(
@@ -1190,11 +981,10 @@ async fn up_serves_the_dashboard_and_starts_one_default_run() {
     );
     up.kill();
     // Started again on the same data, it resumes that run instead of adding another.
-    let up = Server::spawn(&args);
-    let printed = up.printed().join("\n");
+    let up = Learner::start(Spawn::new(GYRO_SERVER).args(args));
+    let printed = up.process.lines().join("\n");
     assert!(printed.contains("resuming run-1"), "{printed}");
-    let runs = get(&up, "/api/runs").await.json();
+    let runs = up.api().get("/api/runs").await.json();
     assert_eq!(runs["runs"].as_array().unwrap().len(), 1);
     drop(up);
-    std::fs::remove_dir_all(&data).ok();
 }

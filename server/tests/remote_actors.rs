@@ -10,114 +10,18 @@
 //! - a run stepping on a sim server shows that server `connected` in GetRun and the REST JSON,
 //!   and `reconnecting` once the server is killed.
 
-use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::sync::mpsc;
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use gyro_learner::tensorboard::{event_files, proto as tb, read_events};
 use gyro_proto::learner::v1::{self as pb, learner_client::LearnerClient};
-use serde_json::Value;
+use gyro_test_support::{learner, sim, temp_dir, workspace_binary};
+use serde_json::{json, Value};
 use tonic::transport::Channel;
 use tonic::{Code, Request};
 
 const TOKEN: &str = "s3cret";
-
-/// A child process killed when dropped.
-struct Proc {
-    child: Child,
-}
-
-impl Proc {
-    /// Spawns `gyro-server ARGS` and waits for the stdout lines `wanted` prefixes; returns the
-    /// rest of each such line.
-    fn spawn(args: &[&str], wanted: &[&str]) -> (Proc, Vec<String>) {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_gyro-server"))
-            .args(args)
-            .env("RUST_LOG", "warn")
-            .env_remove("GYRO_TOKEN")
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("gyro-server starts");
-        let stdout = child.stdout.take().unwrap();
-        let (tx, rx) = mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-                let _ = tx.send(line);
-            }
-        });
-        let mut found = vec![None; wanted.len()];
-        let deadline = Instant::now() + Duration::from_secs(60);
-        while found.iter().any(Option::is_none) {
-            let left = deadline.saturating_duration_since(Instant::now());
-            let line = rx
-                .recv_timeout(left)
-                .unwrap_or_else(|_| panic!("{args:?} did not print {wanted:?}"));
-            for (slot, prefix) in found.iter_mut().zip(wanted) {
-                if let Some(rest) = line.strip_prefix(prefix) {
-                    *slot = Some(rest.trim().to_string());
-                }
-            }
-        }
-        (
-            Proc { child },
-            found.into_iter().map(Option::unwrap).collect(),
-        )
-    }
-
-    fn kill(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        self.kill();
-    }
-}
-
-fn sim() -> (Proc, String) {
-    let (p, v) = Proc::spawn(
-        &["sim", "--listen", "127.0.0.1:0"],
-        &["gyro-server sim listening on "],
-    );
-    (p, v[0].clone())
-}
-
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("gyro-actors-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-/// The `gyroctl` binary of this workspace, built next to gyro-server in the same profile.
-fn gyroctl_binary() -> PathBuf {
-    let server = PathBuf::from(env!("CARGO_BIN_EXE_gyro-server"));
-    let dir = server.parent().unwrap().to_path_buf();
-    let mut build = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
-    build
-        .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
-        .args(["build", "-q", "-p", "gyroctl", "--bin", "gyroctl"]);
-    if dir.file_name().is_some_and(|n| n == "release") {
-        build.arg("--release");
-    }
-    assert!(build.status().unwrap().success(), "building gyroctl failed");
-    dir.join("gyroctl")
-}
-
-async fn client(url: &str) -> LearnerClient<Channel> {
-    let ch = Channel::from_shared(url.to_string())
-        .unwrap()
-        .connect()
-        .await
-        .expect("connects");
-    LearnerClient::new(ch)
-}
+const GYRO_SERVER: &str = env!("CARGO_BIN_EXE_gyro-server");
 
 fn authed<T>(msg: T, token: Option<&str>) -> Request<T> {
     let mut r = Request::new(msg);
@@ -216,69 +120,19 @@ async fn push(
         .map(|r| r.into_inner())
 }
 
-async fn http_get(host: &str, path: &str) -> Value {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let mut s = tokio::net::TcpStream::connect(host).await.unwrap();
-    s.write_all(
-        format!("GET {path} HTTP/1.1\r\nhost: {host}\r\nconnection: close\r\n\r\n").as_bytes(),
-    )
-    .await
-    .unwrap();
-    let mut buf = String::new();
-    s.read_to_string(&mut buf).await.unwrap();
-    let body = buf.split_once("\r\n\r\n").unwrap().1;
-    serde_json::from_str(body).unwrap_or_else(|e| panic!("{e}: {buf}"))
-}
-
-async fn http_post(host: &str, path: &str, body: &str, token: Option<&str>) -> (u16, Value) {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let mut s = tokio::net::TcpStream::connect(host).await.unwrap();
-    let auth = token.map_or(String::new(), |t| format!("authorization: Bearer {t}\r\n"));
-    let req = format!(
-        "POST {path} HTTP/1.1\r\nhost: {host}\r\ncontent-type: application/json\r\n{auth}content-length: {}\r\nconnection: close\r\n\r\n{body}",
-        body.len()
-    );
-    s.write_all(req.as_bytes()).await.unwrap();
-    let mut buf = String::new();
-    s.read_to_string(&mut buf).await.unwrap();
-    let code: u16 = buf[9..12].parse().unwrap();
-    let body = buf.split_once("\r\n\r\n").unwrap().1;
-    (code, serde_json::from_str(body).unwrap_or(Value::Null))
-}
-
-fn learner(data: &Path, sim: &str) -> (Proc, String, String) {
-    let (p, v) = Proc::spawn(
-        &[
-            "learner",
-            "--listen",
-            "127.0.0.1:0",
-            "--http",
-            "127.0.0.1:0",
-            "--data",
-            data.to_str().unwrap(),
-            "--token",
-            TOKEN,
-            "--max-runs",
-            "4",
-            "--sim",
-            sim,
-        ],
-        &[
-            "learner grpc listening on ",
-            "learner http listening on http://",
-            "dashboard: ",
-        ],
-    );
-    (p, v[0].clone(), v[1].clone())
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_actor_feeds_a_remote_run_to_completion_and_bad_input_is_refused() {
-    let data = temp_dir("feed");
-    let (_actor_sim, actor_sim_url) = sim();
-    let (mut run_sim, run_sim_url) = sim();
-    let (_learner, grpc, http) = learner(&data, &run_sim_url);
-    let mut c = client(&grpc).await;
+    let data = temp_dir("actors-feed");
+    let actor_sim = sim(GYRO_SERVER, &[]);
+    let mut run_sim = sim(GYRO_SERVER, &[]);
+    let run_sim_url = run_sim.url.clone();
+    let server = learner(
+        GYRO_SERVER,
+        data.path(),
+        &["--token", TOKEN, "--max-runs", "4", "--sim", &run_sim_url],
+    );
+    let (grpc, api) = (server.grpc.clone(), server.api());
+    let mut c = server.client().await;
 
     // A run fed by remote actors: 40 steps of 8 transitions, one update per 8 received.
     let a = start(&mut c, spec(40, &[("actors", "remote"), ("num_envs", "8")])).await;
@@ -287,12 +141,12 @@ async fn an_actor_feeds_a_remote_run_to_completion_and_bad_input_is_refused() {
     assert_eq!(actors.mode, "remote");
     assert!(a.sims.is_empty(), "a remote-actor run steps no sim: {a:?}");
 
-    let out = Command::new(gyroctl_binary())
+    let out = Command::new(workspace_binary("gyroctl", "gyroctl"))
         .args([
             "--learner",
             &grpc,
             "--sim",
-            &actor_sim_url,
+            &actor_sim.url,
             "--token",
             TOKEN,
         ])
@@ -365,7 +219,7 @@ async fn an_actor_feeds_a_remote_run_to_completion_and_bad_input_is_refused() {
     assert!(*received.last().unwrap() >= 320.0, "{received:?}");
 
     // Its TensorBoard file holds every stored event as a scalar (tag, step, value).
-    let files = event_files(&data.join("runs").join(&a.id));
+    let files = event_files(&data.path().join("runs").join(&a.id));
     assert_eq!(files.len(), 1, "{files:?}");
     let events = read_events(&files[0]).expect("a valid event file");
     assert!(matches!(&events[0].what, Some(tb::What::FileVersion(v)) if v == "brain.Event:2"));
@@ -494,35 +348,32 @@ async fn an_actor_feeds_a_remote_run_to_completion_and_bad_input_is_refused() {
     assert!(shown.act_requests >= 1);
 
     // The REST mirror of Act and of one pushed batch.
-    let (code, v) = http_post(
-        &http,
-        &format!("/api/runs/{}/act", r.id),
-        &format!("{{\"observations\":{:?}}}", vec![0.0f32; 18]),
-        None,
-    )
-    .await;
-    assert_eq!(code, 200, "{v}");
+    let act_path = format!("/api/runs/{}/act", r.id);
+    let acted = api
+        .post_json(&act_path, None, &json!({"observations": vec![0.0f32; 18]}))
+        .await;
+    assert_eq!(acted.status, 200, "{}", acted.body);
+    let v = acted.json();
     assert_eq!(v["actions"].as_array().unwrap().len(), 4, "{v}");
-    let (code, _) = http_post(
-        &http,
-        &format!("/api/runs/{}/act", r.id),
-        r#"{"observations":[1,2]}"#,
-        None,
-    )
-    .await;
-    assert_eq!(code, 400);
+    let short = api.post(&act_path, None, r#"{"observations":[1,2]}"#).await;
+    assert_eq!(short.status, 400);
     let t = r#"{"observations":[0,0,0,0,0,0,0,0,0],"actions":[0,0],"rewards":[1],"next_observations":[0,0,0,0,0,0,0,0,0],"terminals":[0],"truncations":[1]}"#;
     let path = format!("/api/runs/{}/transitions", r.id);
-    assert_eq!(http_post(&http, &path, t, None).await.0, 401);
-    let (code, v) = http_post(&http, &path, t, Some(TOKEN)).await;
-    assert_eq!((code, v["accepted"].as_u64()), (200, Some(1)), "{v}");
+    assert_eq!(api.post(&path, None, t).await.status, 401);
+    let pushed = api.post(&path, Some(TOKEN), t).await;
+    assert_eq!(
+        (pushed.status, pushed.json()["accepted"].as_u64()),
+        (200, Some(1)),
+        "{}",
+        pushed.body
+    );
 
     // The local run's sim server: connected, in gRPC and REST, then reconnecting once killed.
     let lr = wait_for(&mut c, &l.id, 30, |r| !r.sims.is_empty()).await;
     assert_eq!(lr.sims.len(), 1);
     assert_eq!(lr.sims[0].url, run_sim_url);
     assert_eq!(lr.sims[0].state, "connected", "{lr:?}");
-    let rest = http_get(&http, &format!("/api/runs/{}", l.id)).await;
+    let rest = api.get(&format!("/api/runs/{}", l.id)).await.json();
     assert_eq!(
         rest["sims"]["servers"][0]["url"],
         run_sim_url.as_str(),
@@ -536,7 +387,7 @@ async fn an_actor_feeds_a_remote_run_to_completion_and_bad_input_is_refused() {
     })
     .await;
     assert_eq!(lost.sims[0].state, "reconnecting", "{lost:?}");
-    let rest = http_get(&http, &format!("/api/runs/{}", l.id)).await;
+    let rest = api.get(&format!("/api/runs/{}", l.id)).await.json();
     assert_eq!(
         rest["sims"]["servers"][0]["state"], "reconnecting",
         "{rest}"
@@ -564,5 +415,4 @@ async fn an_actor_feeds_a_remote_run_to_completion_and_bad_input_is_refused() {
             "{s:?}"
         );
     }
-    let _ = std::fs::remove_dir_all(&data);
 }

@@ -1,62 +1,19 @@
 //! `RemoteEnv` against real `gyro-server sim` processes: sharding, determinism, failover, and
 //! `gyro-server train --sim` surviving a killed server.
 
-#[allow(dead_code)]
-#[path = "../src/remote_env.rs"]
-mod remote_env;
-
-use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Child, ChildStdout, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use gyro_learner::env::{EnvSource, LocalEnv};
+use gyro_server::remote_env::{RemoteEnv, RemoteEnvOptions};
 use gyro_sim::{EnvConfig, StepBuffers};
-use remote_env::{RemoteEnv, RemoteEnvOptions};
+use gyro_test_support::{learner_with, sim, temp_dir, Sim, Spawn};
 
-/// A `gyro-server sim` child on a free loopback port, killed when dropped.
-struct Server {
-    child: Child,
-    addr: String,
-    _stdout: BufReader<ChildStdout>,
-}
+const GYRO_SERVER: &str = env!("CARGO_BIN_EXE_gyro-server");
 
-impl Server {
-    fn start() -> Server {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_gyro-server"))
-            .args(["sim", "--listen", "127.0.0.1:0"])
-            .env("RUST_LOG", "warn")
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("gyro-server starts");
-        let mut stdout = BufReader::new(child.stdout.take().unwrap());
-        let mut line = String::new();
-        stdout.read_line(&mut line).expect("reads the first line");
-        let addr = line
-            .trim()
-            .strip_prefix("gyro-server sim listening on ")
-            .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
-            .to_string();
-        Server {
-            child,
-            addr,
-            _stdout: stdout,
-        }
-    }
-
-    /// SIGKILL, and wait until it is gone.
-    fn kill(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        self.kill();
-    }
+/// A `gyro-server sim` on a free loopback port, killed when dropped.
+fn start_sim() -> Sim {
+    sim(GYRO_SERVER, &[])
 }
 
 fn config() -> EnvConfig {
@@ -96,11 +53,11 @@ fn fast_options(max_wait: Duration) -> RemoteEnvOptions {
 
 #[test]
 fn sharded_remote_env_is_deterministic_and_one_server_equals_local_env() {
-    let (s1, s2) = (Server::start(), Server::start());
+    let (s1, s2) = (start_sim(), start_sim());
     let (n, seed) = (10, 7);
     let mut local = LocalEnv::new(config(), n, seed, 1).unwrap();
-    let mut one = RemoteEnv::connect(std::slice::from_ref(&s1.addr), config(), n, seed).unwrap();
-    let urls = vec![s1.addr.clone(), s2.addr.clone()];
+    let mut one = RemoteEnv::connect(std::slice::from_ref(&s1.url), config(), n, seed).unwrap();
+    let urls = vec![s1.url.clone(), s2.url.clone()];
     let mut a = RemoteEnv::connect(&urls, config(), n, seed).unwrap();
     let mut b = RemoteEnv::connect(&urls, config(), n, seed).unwrap();
     let st = a.status();
@@ -157,8 +114,8 @@ fn sharded_remote_env_is_deterministic_and_one_server_equals_local_env() {
 
 #[test]
 fn a_killed_server_s_shard_is_rehomed_and_no_server_is_an_error() {
-    let (mut s1, mut s2) = (Server::start(), Server::start());
-    let urls = vec![s1.addr.clone(), s2.addr.clone()];
+    let (mut s1, mut s2) = (start_sim(), start_sim());
+    let urls = vec![s1.url.clone(), s2.url.clone()];
     let n = 6;
     let mut env =
         RemoteEnv::connect_with(&urls, config(), n, 3, fast_options(Duration::from_secs(1)))
@@ -206,10 +163,10 @@ fn metrics_lines(path: &Path) -> usize {
 
 #[test]
 fn train_with_two_sims_finishes_after_one_is_killed() {
-    let (s1, mut s2) = (Server::start(), Server::start());
-    let dir = std::env::temp_dir().join(format!("gyro-remote-train-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    let mut child = Command::new(env!("CARGO_BIN_EXE_gyro-server"))
+    let (s1, mut s2) = (start_sim(), start_sim());
+    let tmp = temp_dir("remote-train");
+    let dir = tmp.path().join("run");
+    let mut train = Spawn::new(GYRO_SERVER)
         .args([
             "train",
             "--algo",
@@ -221,9 +178,9 @@ fn train_with_two_sims_finishes_after_one_is_killed() {
             "--out",
             dir.to_str().unwrap(),
             "--sim",
-            &s1.addr,
+            &s1.url,
             "--sim",
-            &s2.addr,
+            &s2.url,
             "--set",
             "hidden=16x2",
             "batch_size=16",
@@ -235,115 +192,51 @@ fn train_with_two_sims_finishes_after_one_is_killed() {
             "checkpoint_every=0",
             "log_every=20",
         ])
-        .env("RUST_LOG", "warn")
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let stderr = child.stderr.take().unwrap();
-    let log = std::thread::spawn(move || std::io::read_to_string(stderr).unwrap_or_default());
+        .start();
     let metrics = dir.join("metrics.jsonl");
     let deadline = Instant::now() + Duration::from_secs(30);
     let mut killed_while_running = false;
     loop {
         if metrics_lines(&metrics) >= 2 {
-            killed_while_running = child.try_wait().unwrap().is_none();
+            killed_while_running = train.try_wait().is_none();
             s2.kill();
             break;
         }
-        if child.try_wait().unwrap().is_some() || Instant::now() > deadline {
+        if train.try_wait().is_some() || Instant::now() > deadline {
             break;
         }
         std::thread::sleep(Duration::from_millis(5));
     }
-    let status = child.wait().unwrap();
-    let log = log.join().unwrap();
+    let status = train.wait_exit(Duration::from_secs(120));
+    let log = train.stderr();
     assert!(status.success(), "train failed: {log}");
     assert!(killed_while_running, "the run ended before the kill: {log}");
     assert!(dir.join("report.json").exists());
     assert!(log.contains("re-homed shard"), "no re-home logged: {log}");
     drop(s1);
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// One HTTP/1.1 request on a fresh connection; returns (status, body).
-fn http(host: &str, method: &str, path: &str, body: &str) -> (u16, String) {
-    use std::io::{Read, Write};
-    let mut s = std::net::TcpStream::connect(host).unwrap();
-    write!(
-        s,
-        "{method} {path} HTTP/1.1\r\nhost: {host}\r\nconnection: close\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n{body}",
-        body.len()
-    )
-    .unwrap();
-    let mut out = String::new();
-    s.read_to_string(&mut out).unwrap();
-    let status = out[9..12].parse().unwrap();
-    let body = out.split_once("\r\n\r\n").map(|(_, b)| b).unwrap_or("");
-    // The API may answer chunked: keep the JSON object only.
-    let body = match (body.find('{'), body.rfind('}')) {
-        (Some(a), Some(b)) => body[a..=b].to_string(),
-        _ => body.to_string(),
-    };
-    (status, body)
-}
-
-#[test]
-fn learner_runs_use_the_sims_given_with_sim() {
-    let (s1, s2) = (Server::start(), Server::start());
-    let data = std::env::temp_dir().join(format!("gyro-remote-learner-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&data);
-    let mut child = Command::new(env!("CARGO_BIN_EXE_gyro-server"))
-        .args([
-            "learner",
-            "--listen",
-            "127.0.0.1:0",
-            "--http",
-            "127.0.0.1:0",
-        ])
-        .args(["--data", data.to_str().unwrap()])
-        .args(["--sim", &s1.addr, "--sim", &s2.addr])
-        .env("RUST_LOG", "info")
-        .env_remove("GYRO_TOKEN")
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let stderr = child.stderr.take().unwrap();
-    let log = std::thread::spawn(move || std::io::read_to_string(stderr).unwrap_or_default());
-    let mut stdout = BufReader::new(child.stdout.take().unwrap());
-    let mut host = None;
-    loop {
-        let mut line = String::new();
-        assert!(stdout.read_line(&mut line).unwrap() > 0, "learner exited");
-        if let Some(a) = line
-            .trim()
-            .strip_prefix("learner http listening on http://")
-        {
-            host = Some(a.to_string());
-        }
-        if line.starts_with("dashboard: ") {
-            break;
-        }
-    }
-    let host = host.unwrap();
+#[tokio::test]
+async fn learner_runs_use_the_sims_given_with_sim() {
+    let (s1, s2) = (start_sim(), start_sim());
+    let data = temp_dir("remote-learner");
+    let mut learner = learner_with(
+        Spawn::new(GYRO_SERVER).env("RUST_LOG", "info"),
+        data.path(),
+        &["--sim", &s1.url, "--sim", &s2.url],
+    );
+    let api = learner.api();
     let spec = serde_json::json!({
         "algo": "bc", "offline_steps": 0, "online_steps": 100, "seed": 1,
         "settings": {"hidden": "16x2", "batch_size": 16, "num_envs": 8, "warmup_steps": 20,
             "eval_every": 0, "eval_trials": 2, "final_eval_trials": 2, "log_every": 20},
     });
-    let (status, body) = http(&host, "POST", "/api/runs", &spec.to_string());
-    assert_eq!(status, 201, "{body}");
-    let id = serde_json::from_str::<serde_json::Value>(&body).unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let created = api.post_json("/api/runs", None, &spec).await;
+    assert_eq!(created.status, 201, "{}", created.body);
+    let id = created.json()["id"].as_str().unwrap().to_string();
     let deadline = Instant::now() + Duration::from_secs(30);
     let run = loop {
-        let (_, body) = http(&host, "GET", &format!("/api/runs/{id}"), "");
-        let run: serde_json::Value = serde_json::from_str(&body).unwrap();
+        let run = api.get(&format!("/api/runs/{id}")).await.json();
         if matches!(
             run["status"].as_str(),
             Some("finished" | "failed" | "stopped")
@@ -351,12 +244,10 @@ fn learner_runs_use_the_sims_given_with_sim() {
             break run;
         }
         assert!(Instant::now() < deadline, "run did not end: {run}");
-        std::thread::sleep(Duration::from_millis(50));
+        tokio::time::sleep(Duration::from_millis(50)).await;
     };
-    let _ = child.kill();
-    let _ = child.wait();
-    let log = log.join().unwrap();
+    learner.kill();
+    let log = learner.process.stderr();
     assert_eq!(run["status"], "finished", "{run}\n{log}");
     assert!(log.contains("remote environment connected"), "{log}");
-    let _ = std::fs::remove_dir_all(&data);
 }

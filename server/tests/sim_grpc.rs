@@ -7,12 +7,12 @@
 //! reference bit for bit, as the protocol requires). The tests that need our own process (flags,
 //! limits, SIGTERM, startup checks) always spawn it.
 
-use std::io::{BufRead, BufReader};
-use std::process::{Child, ChildStdout, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use gyro_proto::sim::v1::{self as pb, simulator_client::SimulatorClient};
 use gyro_sim::{BatchEnv, EnvConfig, StepBuffers};
+use gyro_test_support::{grpc_channel, sim, Process, Sim};
 use pb::session_request::Request as Q;
 use pb::session_response::Response as A;
 use tokio::sync::mpsc;
@@ -20,98 +20,45 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
 use tonic::Code;
 
-/// A `gyro-server sim` child on a free loopback port, killed when dropped.
+/// The server a test talks to: an external backend (conformance runs) or a spawned
+/// `gyro-server sim` on a free loopback port, killed when dropped.
 struct Server {
-    child: Child,
-    addr: String,
-    // Kept open so the server never writes to a closed pipe.
-    _stdout: BufReader<ChildStdout>,
-}
-
-/// The server a conformance test talks to: an external backend or a spawned `gyro-server sim`.
-enum Backend {
-    External(String),
-    Spawned(Server),
-}
-
-impl Backend {
-    fn start() -> Backend {
-        match std::env::var("GYRO_SIM_CONFORMANCE_URL") {
-            Ok(url) if !url.trim().is_empty() => Backend::External(url.trim().to_string()),
-            _ => Backend::Spawned(Server::start(&[])),
-        }
-    }
-
-    async fn client(&self) -> SimulatorClient<Channel> {
-        match self {
-            Backend::External(url) => {
-                let channel = Channel::from_shared(url.clone())
-                    .expect("GYRO_SIM_CONFORMANCE_URL is a URL")
-                    .connect()
-                    .await
-                    .expect("connects to GYRO_SIM_CONFORMANCE_URL");
-                SimulatorClient::new(channel).max_decoding_message_size(16 << 20)
-            }
-            Backend::Spawned(server) => server.client().await,
-        }
-    }
-
-    async fn channel(&self) -> Channel {
-        match self {
-            Backend::External(url) => Channel::from_shared(url.clone())
-                .expect("GYRO_SIM_CONFORMANCE_URL is a URL")
-                .connect()
-                .await
-                .expect("connects to GYRO_SIM_CONFORMANCE_URL"),
-            Backend::Spawned(server) => server.channel().await,
-        }
-    }
+    url: String,
+    spawned: Option<Sim>,
 }
 
 impl Server {
-    fn start(extra: &[&str]) -> Server {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_gyro-server"))
-            .args(["sim", "--listen", "127.0.0.1:0"])
-            .args(extra)
-            .env("RUST_LOG", "warn")
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("gyro-server starts");
-        let mut stdout = BufReader::new(child.stdout.take().unwrap());
-        let mut line = String::new();
-        stdout.read_line(&mut line).expect("reads the first line");
-        let addr = line
-            .trim()
-            .strip_prefix("gyro-server sim listening on ")
-            .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
-            .to_string();
-        assert!(addr.starts_with("http://127.0.0.1:"), "{addr}");
-        Server {
-            child,
-            addr,
-            _stdout: stdout,
+    /// The conformance backend: `GYRO_SIM_CONFORMANCE_URL`, or else a spawned server.
+    fn backend() -> Server {
+        match std::env::var("GYRO_SIM_CONFORMANCE_URL") {
+            Ok(url) if !url.trim().is_empty() => Server {
+                url: url.trim().to_string(),
+                spawned: None,
+            },
+            _ => Server::start(&[]),
         }
     }
 
+    /// Always our own `gyro-server sim`, with `extra` options.
+    fn start(extra: &[&str]) -> Server {
+        let sim = sim(env!("CARGO_BIN_EXE_gyro-server"), extra);
+        assert!(sim.url.starts_with("http://127.0.0.1:"), "{}", sim.url);
+        Server {
+            url: sim.url.clone(),
+            spawned: Some(sim),
+        }
+    }
+
+    fn process(&mut self) -> &mut Process {
+        &mut self.spawned.as_mut().expect("a spawned server").process
+    }
+
     async fn channel(&self) -> Channel {
-        Channel::from_shared(self.addr.clone())
-            .unwrap()
-            .connect()
-            .await
-            .expect("connects")
+        grpc_channel(&self.url).await
     }
 
     async fn client(&self) -> SimulatorClient<Channel> {
         SimulatorClient::new(self.channel().await).max_decoding_message_size(16 << 20)
-    }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
     }
 }
 
@@ -186,7 +133,7 @@ fn step_of(resp: pb::SessionResponse) -> pb::StepResponse {
 
 #[tokio::test]
 async fn unary_lifecycle_create_specs_reset_step_close() {
-    let server = Backend::start();
+    let server = Server::backend();
     let mut c = server.client().await;
     let created = c
         .create_batch(create(3, 42, ""))
@@ -241,7 +188,7 @@ async fn unary_lifecycle_create_specs_reset_step_close() {
 
 #[tokio::test]
 async fn autoreset_over_the_wire_truncates_then_starts_ignoring_the_action() {
-    let server = Backend::start();
+    let server = Server::backend();
     let mut c = server.client().await;
     let json = r#"{"episode_steps": 3}"#;
     let a = c
@@ -289,7 +236,7 @@ async fn autoreset_over_the_wire_truncates_then_starts_ignoring_the_action() {
 
 #[tokio::test]
 async fn observations_equal_an_in_process_batch_env_bit_for_bit() {
-    let server = Backend::start();
+    let server = Server::backend();
     let mut c = server.client().await;
     let json = r#"{"episode_steps": 7, "randomization": "report", "friction": "table3"}"#;
     let n = 13;
@@ -318,7 +265,7 @@ async fn observations_equal_an_in_process_batch_env_bit_for_bit() {
 
 #[tokio::test]
 async fn session_pipelines_50_steps_in_order() {
-    let server = Backend::start();
+    let server = Server::backend();
     let mut c = server.client().await;
     let (tx, rx) = mpsc::channel(128);
     let mut responses = c
@@ -480,7 +427,7 @@ async fn in_band_errors_keep_the_session_open() {
 
 #[tokio::test]
 async fn a_second_clients_batch_is_unaffected_and_session_batches_close_with_the_stream() {
-    let server = Backend::start();
+    let server = Server::backend();
     let mut good = server.client().await;
     let mut bad = server.client().await;
     let mine = good
@@ -616,7 +563,7 @@ async fn limits_are_reported_with_proper_status_codes() {
 
 #[tokio::test]
 async fn a_full_size_batch_steps_over_the_wire() {
-    let server = Backend::start();
+    let server = Server::backend();
     let mut c = server.client().await;
     let n = 65_536;
     let created = c
@@ -649,7 +596,7 @@ async fn health_reports_serving_and_reflection_lists_the_services() {
         server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
         ServerReflectionRequest,
     };
-    let server = Backend::start();
+    let server = Server::backend();
     let channel = server.channel().await;
     let mut health = HealthClient::new(channel.clone());
     for service in ["", "gyro.sim.v1.Simulator"] {
@@ -687,7 +634,7 @@ async fn health_reports_serving_and_reflection_lists_the_services() {
         assert!(names.iter().any(|n| n == want), "{want} in {names:?}");
     }
     // Ours lists only what it serves: not the learner's service.
-    if matches!(server, Backend::Spawned(_)) {
+    if server.spawned.is_some() {
         assert!(
             !names.iter().any(|n| n.starts_with("gyro.learner")),
             "{names:?}"
@@ -715,7 +662,7 @@ async fn sigterm_ends_open_sessions_and_exits_cleanly() {
     tx.send(req(1, Q::Create(create(2, 1, "")))).await.unwrap();
     responses.message().await.unwrap().unwrap();
     let status = Command::new("kill")
-        .args(["-TERM", &server.child.id().to_string()])
+        .args(["-TERM", &server.process().id().to_string()])
         .status()
         .unwrap();
     assert!(status.success());
@@ -723,14 +670,7 @@ async fn sigterm_ends_open_sessions_and_exits_cleanly() {
     // Generous limits: the suite runs beside other test binaries on two cores.
     let ended = tokio::time::timeout(Duration::from_secs(30), responses.message()).await;
     assert!(!matches!(ended, Ok(Ok(Some(_))) | Err(_)), "{ended:?}");
-    let deadline = Instant::now() + Duration::from_secs(30);
-    let exit = loop {
-        if let Some(s) = server.child.try_wait().unwrap() {
-            break s;
-        }
-        assert!(Instant::now() < deadline, "the server did not exit");
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let exit = server.process().wait_exit(Duration::from_secs(30));
     assert!(exit.success(), "{exit:?}");
     drop(tx);
 }

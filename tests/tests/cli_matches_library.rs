@@ -1,12 +1,12 @@
 //! The binary and the library agree: what `gyro-server` prints is what the sim crate computes.
 
-use gyro_integration_tests::gyro_server_binary;
 use gyro_sim::eval::{evaluate, EvalOptions};
 use gyro_sim::{FlController, Scenario};
+use gyro_test_support::workspace_binary;
 
 #[test]
 fn eval_json_of_the_binary_equals_the_library_report() {
-    let out = std::process::Command::new(gyro_server_binary())
+    let out = std::process::Command::new(workspace_binary("gyro-server", "gyro-server"))
         .args([
             "eval", "--policy", "fl", "--trials", "40", "--seed", "7", "--json",
         ])
@@ -32,7 +32,7 @@ fn eval_json_of_the_binary_equals_the_library_report() {
 
 #[test]
 fn rollout_of_the_binary_equals_the_library_trajectory() {
-    let out = std::process::Command::new(gyro_server_binary())
+    let out = std::process::Command::new(workspace_binary("gyro-server", "gyro-server"))
         .args(["rollout", "--scenario", "multi-step"])
         .output()
         .unwrap();

@@ -12,25 +12,12 @@
 //! `data-points` (points drawn) and `data-draws`; each run row has `data-id`, `data-status` and
 //! `data-step`.
 
-use std::io::{BufRead, BufReader};
-use std::net::{TcpListener, TcpStream};
+use std::net::TcpStream;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use fantoccini::{Client, ClientBuilder, Locator};
-use gyro_integration_tests::gyro_server_binary;
-
-/// A child process killed when dropped.
-struct Killed(Child);
-
-impl Drop for Killed {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
+use gyro_test_support::{free_port, learner, temp_dir, workspace_binary, Process, Spawn};
 
 /// `name` as given by the environment variable `var`, or the first of `names` on `PATH`.
 fn find_program(var: &str, names: &[&str]) -> Option<PathBuf> {
@@ -43,69 +30,10 @@ fn find_program(var: &str, names: &[&str]) -> Option<PathBuf> {
         .find(|p| p.is_file())
 }
 
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-/// Starts `gyro-server learner` on loopback ports; returns it and its HTTP address.
-fn start_learner(data: &Path) -> (Killed, String) {
-    let mut child = Command::new(gyro_server_binary())
-        .args([
-            "learner",
-            "--listen",
-            "127.0.0.1:0",
-            "--http",
-            "127.0.0.1:0",
-        ])
-        .arg("--data")
-        .arg(data)
-        .env("RUST_LOG", "warn")
-        .env_remove("GYRO_TOKEN")
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("gyro-server starts");
-    let stdout = child.stdout.take().unwrap();
-    let child = Killed(child);
-    let (tx, rx) = mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            let _ = tx.send(line);
-        }
-    });
-    let deadline = Instant::now() + Duration::from_secs(60);
-    let mut http = None;
-    loop {
-        let left = deadline.saturating_duration_since(Instant::now());
-        let line = rx
-            .recv_timeout(left)
-            .expect("gyro-server learner prints its addresses");
-        if let Some(a) = line.strip_prefix("learner http listening on ") {
-            http = Some(a.trim().to_string());
-        }
-        if line.starts_with("dashboard: ") {
-            break;
-        }
-    }
-    (child, http.expect("an http listening line"))
-}
-
 /// Starts chromedriver on a free loopback port and waits until it accepts connections.
-fn start_chromedriver(driver: &Path) -> (Killed, String) {
+fn start_chromedriver(driver: &Path) -> (Process, String) {
     let port = free_port();
-    let child = Command::new(driver)
-        .arg(format!("--port={port}"))
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("chromedriver starts");
-    let child = Killed(child);
+    let child = Spawn::new(driver).arg(format!("--port={port}")).start();
     let deadline = Instant::now() + Duration::from_secs(20);
     while TcpStream::connect(("127.0.0.1", port)).is_err() {
         assert!(Instant::now() < deadline, "chromedriver never listened");
@@ -289,10 +217,13 @@ fn dashboard_shows_the_run_and_its_chart_updates_in_headless_chromium() {
         eprintln!("========================================================================\n");
         return;
     };
-    let data = std::env::temp_dir().join(format!("gyro-browser-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&data);
-    std::fs::create_dir_all(&data).unwrap();
-    let (_server, http) = start_learner(&data);
+    let data = temp_dir("browser");
+    let server = learner(
+        workspace_binary("gyro-server", "gyro-server"),
+        data.path(),
+        &[],
+    );
+    let http = format!("http://{}", server.http);
     let (_driver, webdriver) = start_chromedriver(&driver);
 
     let rt = tokio::runtime::Runtime::new().unwrap();
@@ -321,5 +252,4 @@ fn dashboard_shows_the_run_and_its_chart_updates_in_headless_chromium() {
         let _ = client.close().await;
         result.expect("the browser test finished within 240 s");
     });
-    let _ = std::fs::remove_dir_all(&data);
 }
