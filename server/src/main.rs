@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 // The commands live in the library (src/lib.rs), which the fuzz targets and tests link too.
 use gyro_server::commands::{bench, compare, dataset, eval, health, rollout, train, up};
+use gyro_server::util::logging::{self, LogFormat};
 use gyro_server::{learner_service, sim_service};
 
 /// The gyroscope simulation-and-training server.
@@ -13,6 +14,16 @@ use gyro_server::{learner_service, sim_service};
 #[derive(Parser, Debug)]
 #[command(name = "gyro-server", version, about, long_about)]
 struct Cli {
+    /// Log lines on stderr: text (coloured only on a terminal) or json (one object per line).
+    /// `RUST_LOG` sets the level (default info).
+    #[arg(
+        long,
+        value_enum,
+        env = "GYRO_LOG_FORMAT",
+        default_value_t = LogFormat::Text,
+        global = true
+    )]
+    log_format: LogFormat,
     #[command(subcommand)]
     command: Command,
 }
@@ -54,13 +65,8 @@ fn main() -> std::process::ExitCode {
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         std::env::set_var("RAYON_NUM_THREADS", "1");
     }
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
     let cli = Cli::parse();
+    logging::init(cli.log_format);
     let result = match cli.command {
         Command::Up(args) => up::run(args),
         Command::Rollout(args) => rollout::run(args),

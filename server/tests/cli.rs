@@ -5,8 +5,15 @@ use std::process::{Command, Output};
 use gyro_test_support::temp_dir;
 
 fn gyro(args: &[&str]) -> Output {
+    gyro_with(args, &[])
+}
+
+/// `gyro-server ARGS` with environment variables `envs` (and no `GYRO_LOG_FORMAT` of the caller's).
+fn gyro_with(args: &[&str], envs: &[(&str, &str)]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_gyro-server"))
         .args(args)
+        .env_remove("GYRO_LOG_FORMAT")
+        .envs(envs.iter().copied())
         .output()
         .expect("gyro-server runs")
 }
@@ -394,3 +401,67 @@ fn train_online_from_scratch_under_randomization_records_it_and_env_steps() {
     assert!(stderr.contains("wobbly"), "{stderr}");
 }
 
+/// `up` for a moment with `RUST_LOG=info`: a command that logs, starts and stops by itself.
+fn briefly_up(extra: &[&str], envs: &[(&str, &str)]) -> Output {
+    let data = temp_dir("cli-logs");
+    let mut args = extra.to_vec();
+    args.extend([
+        "up",
+        "--no-default-run",
+        "--duration",
+        "0.2",
+        "--listen",
+        "127.0.0.1:0",
+        "--http",
+        "127.0.0.1:0",
+        "--data",
+        data.path().to_str().unwrap(),
+    ]);
+    let mut envs = envs.to_vec();
+    envs.push(("RUST_LOG", "info"));
+    let out = gyro_with(&args, &envs);
+    assert_ok(&out);
+    out
+}
+
+#[test]
+fn log_format_json_writes_one_json_object_per_stderr_line() {
+    for out in [
+        briefly_up(&["--log-format", "json"], &[]),
+        briefly_up(&[], &[("GYRO_LOG_FORMAT", "json")]),
+    ] {
+        let stderr = String::from_utf8(out.stderr).unwrap();
+        let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
+        assert!(!lines.is_empty(), "no log lines");
+        let messages: Vec<String> = lines
+            .iter()
+            .map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l)
+                    .unwrap_or_else(|e| panic!("not a JSON line ({e}): {l:?}"));
+                assert!(v["level"].is_string() && v["timestamp"].is_string(), "{l}");
+                v["fields"]["message"]
+                    .as_str()
+                    .unwrap_or_default()
+                    .to_string()
+            })
+            .collect();
+        assert!(
+            messages.iter().any(|m| m == "learner ready"),
+            "{messages:?}"
+        );
+    }
+    let bad = gyro(&["--log-format", "xml", "eval", "--trials", "1"]);
+    assert_eq!(bad.status.code(), Some(2));
+}
+
+#[test]
+fn piped_text_logs_carry_no_colour_codes() {
+    let out = briefly_up(&[], &[]);
+    let stderr = String::from_utf8(out.stderr).unwrap();
+    assert!(stderr.contains("learner ready"), "{stderr}");
+    assert!(!stderr.contains("\x1b["), "ANSI escapes in {stderr:?}");
+    assert!(
+        serde_json::from_str::<serde_json::Value>(stderr.lines().next().unwrap()).is_err(),
+        "text, not JSON: {stderr}"
+    );
+}

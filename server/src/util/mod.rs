@@ -1,5 +1,6 @@
 //! Small pieces several commands and both services share.
 
 pub mod envargs;
+pub mod logging;
 pub mod plot;
 pub mod shutdown;
