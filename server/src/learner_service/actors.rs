@@ -94,11 +94,6 @@ fn ended() -> ApiError {
     ApiError::Conflict("the run ended; it takes no more requests".into())
 }
 
-/// A request the run had taken but dropped unanswered: it was stopped or ended meanwhile.
-fn cut_short() -> ApiError {
-    ApiError::Cancelled("the run ended before it answered; it takes no more requests".into())
-}
-
 fn unix_ms() -> i64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -153,7 +148,7 @@ impl RunPort {
         };
         let wait = async {
             self.tx.send(msg).await.map_err(|_| ended())?;
-            answer.await.map_err(|_| cut_short())
+            answer.await.map_err(|_| ended())
         };
         let acted = tokio::time::timeout(ACT_TIMEOUT, wait)
             .await

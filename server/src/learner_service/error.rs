@@ -29,8 +29,9 @@ pub enum ApiError {
     NotFound(String),
     /// The run is not in a state that allows the call (finished, not running, no checkpoint…).
     Conflict(String),
-    /// The call was cut short before it completed: the run it waited for was stopped or ended
-    /// meanwhile, or the server cancelled the work while shutting down.
+    /// The call's work was cancelled before it completed (the server is shutting down and its
+    /// blocking pool dropped it). A run that ends while a call waits for it is `Conflict`, as
+    /// for any call on a run that is not running (learner.proto).
     Cancelled(String),
     /// A token is configured and the call lacks it or carries another one.
     Unauthenticated(String),

@@ -27,8 +27,8 @@
 //! invalid spec, a bad query), 401 `unauthenticated` (a token is configured and a POST lacks
 //! `Authorization: Bearer TOKEN`), 403 `forbidden` (a POST from another origin: browsers send
 //! `Origin`, and pages elsewhere must not drive this server), 404 `not_found`, 409
-//! `failed_precondition` (stopping a finished run) or `cancelled` (an Act whose run ended before
-//! it answered), 413 (body over 1 MiB), 415 (a spec that is not `application/json`), 503
+//! `failed_precondition` (stopping a finished run, acting on a run that is not running),
+//! `cancelled` (the call's work was cut off by the server's shutdown), 413 (body over 1 MiB), 415 (a spec that is not `application/json`), 503
 //! `unavailable`, 500 `internal` (a bug or a storage failure; logged). The statuses and codes of
 //! the API's errors come from one mapping, [`ApiError::http_status`].
 
