@@ -60,12 +60,7 @@ impl LearnerService {
         T: Send + 'static,
         F: FnOnce(&Manager) -> Result<T, ApiError> + Send + 'static,
     {
-        let m = self.manager.clone();
-        tokio::task::spawn_blocking(move || f(&m))
-            .await
-            .map_err(ApiError::from_join)
-            .and_then(|r| r)
-            .map_err(|e| self.rejected(e))
+        self.manager.blocking(f).await.map_err(|e| self.rejected(e))
     }
 }
 

@@ -175,12 +175,7 @@ where
     T: Send + 'static,
     F: FnOnce(&Manager) -> Result<T, ApiError> + Send + 'static,
 {
-    let m = state.manager.clone();
-    tokio::task::spawn_blocking(move || f(&m))
-        .await
-        .map_err(ApiError::from_join)
-        .and_then(|r| r)
-        .map_err(HttpError::from)
+    state.manager.blocking(f).await.map_err(HttpError::from)
 }
 
 /// The router of every route above, on `manager`.

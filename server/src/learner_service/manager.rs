@@ -331,6 +331,19 @@ impl Manager {
         }
     }
 
+    /// Runs a blocking call `f` on the manager (one that reads the store or files) on tokio's
+    /// blocking pool, so the reactor keeps serving; both front ends call the manager so.
+    pub async fn blocking<T, F>(self: &Arc<Self>, f: F) -> Result<T, ApiError>
+    where
+        T: Send + 'static,
+        F: FnOnce(&Manager) -> Result<T, ApiError> + Send + 'static,
+    {
+        let m = self.clone();
+        tokio::task::spawn_blocking(move || f(&m))
+            .await
+            .map_err(ApiError::from_join)?
+    }
+
     /// The channel to a running run's thread, without touching the store (Act and
     /// PushTransitions call it for every request); `None` when the run is not running here.
     pub fn active_port(&self, id: &str) -> Option<RunPort> {
