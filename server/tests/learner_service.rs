@@ -9,7 +9,9 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use gyro_proto::learner::v1 as pb;
-use gyro_test_support::{learner, temp_dir, workspace_binary, Learner, Spawn, SseEvent};
+use gyro_test_support::{
+    learner, reflected_services, temp_dir, workspace_binary, Learner, Spawn, SseEvent,
+};
 use serde_json::{json, Value};
 use tonic::Code;
 
@@ -235,6 +237,15 @@ async fn http_api_runs_a_run_with_resumable_events_prometheus_and_the_dashboard(
     let tmp = temp_dir("learner-http");
     let data = tmp.path();
     let server = learner(GYRO_SERVER, data, &[]);
+    // gRPC reflection lists the learner's services only (not the simulator's).
+    let names = reflected_services(&server.grpc).await;
+    for want in ["gyro.learner.v1.Learner", "grpc.health.v1.Health"] {
+        assert!(names.iter().any(|n| n == want), "{want} in {names:?}");
+    }
+    assert!(
+        !names.iter().any(|n| n.starts_with("gyro.sim")),
+        "{names:?}"
+    );
     let health = server.api().get("/healthz").await;
     assert_eq!(
         (health.status, health.json()["status"].clone()),

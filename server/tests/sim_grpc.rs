@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use gyro_proto::sim::v1::{self as pb, simulator_client::SimulatorClient};
 use gyro_sim::{BatchEnv, EnvConfig, StepBuffers};
-use gyro_test_support::{grpc_channel, sim, Process, Sim};
+use gyro_test_support::{grpc_channel, reflected_services, sim, Process, Sim};
 use pb::session_request::Request as Q;
 use pb::session_response::Response as A;
 use tokio::sync::mpsc;
@@ -610,26 +610,7 @@ async fn health_reports_serving_and_reflection_lists_the_services() {
         assert_eq!(r.status(), ServingStatus::Serving, "{service:?}");
     }
 
-    let mut reflection = ServerReflectionClient::new(channel);
-    let requests = [
-        MessageRequest::ListServices(String::new()),
-        MessageRequest::FileContainingSymbol("gyro.sim.v1.Simulator".into()),
-    ]
-    .map(|m| ServerReflectionRequest {
-        host: String::new(),
-        message_request: Some(m),
-    });
-    let mut stream = reflection
-        .server_reflection_info(tokio_stream::iter(requests))
-        .await
-        .unwrap()
-        .into_inner();
-    let Some(MessageResponse::ListServicesResponse(list)) =
-        stream.message().await.unwrap().unwrap().message_response
-    else {
-        panic!("expected a service list")
-    };
-    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    let names = reflected_services(&server.url).await;
     for want in ["gyro.sim.v1.Simulator", "grpc.health.v1.Health"] {
         assert!(names.iter().any(|n| n == want), "{want} in {names:?}");
     }
@@ -640,6 +621,17 @@ async fn health_reports_serving_and_reflection_lists_the_services() {
             "{names:?}"
         );
     }
+    let request = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::FileContainingSymbol(
+            "gyro.sim.v1.Simulator".into(),
+        )),
+    };
+    let mut stream = ServerReflectionClient::new(channel)
+        .server_reflection_info(tokio_stream::once(request))
+        .await
+        .unwrap()
+        .into_inner();
     let Some(MessageResponse::FileDescriptorResponse(files)) =
         stream.message().await.unwrap().unwrap().message_response
     else {

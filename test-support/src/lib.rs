@@ -6,7 +6,7 @@
 //! | [`Spawn`], [`Process`] | start a program (killed on drop) with stdout lines and stderr captured; wait for a printed line |
 //! | [`sim`], [`learner`], [`learner_with`] ([`Sim`], [`Learner`]) | a `gyro-server sim` / `learner` (or `up`) on free loopback ports, up once its address is printed and (learner) `/healthz` answers |
 //! | [`workspace_binary`] | a workspace binary (e.g. `gyroctl`) built once, next to the test's own profile |
-//! | [`grpc_channel`], [`Learner::client`] | a gRPC channel to a URL; a learner's gRPC client |
+//! | [`grpc_channel`], [`Learner::client`], [`reflected_services`] | a gRPC channel to a URL; a learner's gRPC client; the services a server's reflection lists |
 //! | [`Http`], [`Reply`], [`SseEvent`] | a minimal HTTP/1.1 client: GET, POST JSON with a bearer token, raw requests, Server-Sent Events |
 //! | [`temp_dir`], [`free_port`] | a fresh temporary directory (removed on drop), a free loopback port |
 //!
@@ -27,6 +27,32 @@ pub async fn grpc_channel(url: &str) -> tonic::transport::Channel {
         .connect()
         .await
         .unwrap_or_else(|e| panic!("cannot connect to {url}: {e}"))
+}
+
+/// The services the gRPC server at `url` lists through reflection (`grpc.reflection.v1`).
+pub async fn reflected_services(url: &str) -> Vec<String> {
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
+    let request = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
+    let mut stream = ServerReflectionClient::new(grpc_channel(url).await)
+        .server_reflection_info(tokio_stream::once(request))
+        .await
+        .expect("reflection answers")
+        .into_inner();
+    match stream.message().await {
+        Ok(Some(reply)) => match reply.message_response {
+            Some(MessageResponse::ListServicesResponse(list)) => {
+                list.service.into_iter().map(|s| s.name).collect()
+            }
+            other => panic!("expected a service list, got {other:?}"),
+        },
+        other => panic!("no reflection answer: {other:?}"),
+    }
 }
 
 /// A new empty directory under the system's temp dir, named after `name`; removed on drop.
