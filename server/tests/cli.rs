@@ -175,19 +175,8 @@ fn bench_sim_reports_steps_per_second_for_both_models() {
 
 #[test]
 fn up_says_what_it_runs_and_stops_when_asked() {
-    let data = temp_dir("cli-up");
     let started = std::time::Instant::now();
-    let out = gyro(&[
-        "up",
-        "--duration",
-        "0.5",
-        "--listen",
-        "127.0.0.1:0",
-        "--http",
-        "127.0.0.1:0",
-        "--data",
-        data.path().to_str().unwrap(),
-    ]);
+    let (out, data) = up_for("0.5", &[], &[], &[]);
     assert_ok(&out);
     let text = String::from_utf8(out.stdout).unwrap();
     assert!(text.contains("dashboard: http://127.0.0.1:"), "{text}");
@@ -401,25 +390,29 @@ fn train_online_from_scratch_under_randomization_records_it_and_env_steps() {
     assert!(stderr.contains("wobbly"), "{stderr}");
 }
 
-/// `up` for a moment with `RUST_LOG=info`: a command that logs, starts and stops by itself.
-fn briefly_up(extra: &[&str], envs: &[(&str, &str)]) -> Output {
-    let data = temp_dir("cli-logs");
-    let mut args = extra.to_vec();
-    args.extend([
-        "up",
-        "--no-default-run",
-        "--duration",
-        "0.2",
-        "--listen",
-        "127.0.0.1:0",
-        "--http",
-        "127.0.0.1:0",
-        "--data",
-        data.path().to_str().unwrap(),
-    ]);
+/// `gyro-server GLOBAL… up --duration SECONDS` on free loopback ports with a fresh data dir
+/// and `UP_ARGS…`; returns its output and the data dir.
+fn up_for(
+    seconds: &str,
+    global: &[&str],
+    up_args: &[&str],
+    envs: &[(&str, &str)],
+) -> (Output, tempfile::TempDir) {
+    let data = temp_dir("cli-up");
+    let mut args = global.to_vec();
+    args.extend(["up", "--duration", seconds]);
+    args.extend(["--listen", "127.0.0.1:0", "--http", "127.0.0.1:0"]);
+    args.extend(["--data", data.path().to_str().unwrap()]);
+    args.extend(up_args);
+    (gyro_with(&args, envs), data)
+}
+
+/// `up` for a moment without a run, with `RUST_LOG=info`: a command that logs, starts and stops
+/// by itself.
+fn briefly_up(global: &[&str], envs: &[(&str, &str)]) -> Output {
     let mut envs = envs.to_vec();
     envs.push(("RUST_LOG", "info"));
-    let out = gyro_with(&args, &envs);
+    let (out, _data) = up_for("0.2", global, &["--no-default-run"], &envs);
     assert_ok(&out);
     out
 }
