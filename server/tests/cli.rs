@@ -2,27 +2,40 @@
 
 use std::process::{Command, Output};
 
+use gyro_test_support::temp_dir;
+
 fn gyro(args: &[&str]) -> Output {
+    gyro_with(args, &[])
+}
+
+/// `gyro-server ARGS` with environment variables `envs` (and no `GYRO_LOG_FORMAT` of the caller's).
+fn gyro_with(args: &[&str], envs: &[(&str, &str)]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_gyro-server"))
         .args(args)
+        .env_remove("GYRO_LOG_FORMAT")
+        .envs(envs.iter().copied())
         .output()
         .expect("gyro-server runs")
 }
 
-fn stdout_json(out: &Output) -> serde_json::Value {
+/// Asserts the command succeeded; shows its stderr when it did not.
+fn assert_ok(out: &Output) {
     assert!(
         out.status.success(),
         "stderr: {}",
         String::from_utf8_lossy(&out.stderr)
     );
+}
+
+fn stdout_json(out: &Output) -> serde_json::Value {
+    assert_ok(out);
     serde_json::from_slice(&out.stdout).expect("stdout is JSON")
 }
 
 #[test]
 fn rollout_prints_the_documented_json_and_draws_a_plot() {
-    let dir = std::env::temp_dir().join(format!("gyro-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let svg = dir.join("step.svg");
+    let dir = temp_dir("cli-rollout");
+    let svg = dir.path().join("step.svg");
     let out = gyro(&[
         "rollout",
         "--policy",
@@ -67,7 +80,6 @@ fn rollout_prints_the_documented_json_and_draws_a_plot() {
     assert!(
         text.starts_with("t,theta,theta_dot,phi,phi_dot,theta_ref,phi_ref,omega,u_theta,u_phi\n")
     );
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -163,37 +175,21 @@ fn bench_sim_reports_steps_per_second_for_both_models() {
 
 #[test]
 fn up_says_what_it_runs_and_stops_when_asked() {
-    let data = std::env::temp_dir().join(format!("gyro-cli-up-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&data);
     let started = std::time::Instant::now();
-    let out = gyro(&[
-        "up",
-        "--duration",
-        "0.5",
-        "--listen",
-        "127.0.0.1:0",
-        "--http",
-        "127.0.0.1:0",
-        "--data",
-        data.to_str().unwrap(),
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let (out, data) = up_for("0.5", &[], &[], &[]);
+    assert_ok(&out);
     let text = String::from_utf8(out.stdout).unwrap();
     assert!(text.contains("dashboard: http://127.0.0.1:"), "{text}");
     assert!(text.contains("default run: run-1"), "{text}");
     assert!(text.contains("stopping after 0.5 s"), "{text}");
     assert!(started.elapsed().as_secs() < 10, "the run stops promptly");
-    assert!(data.join("runs.sqlite").is_file());
-    std::fs::remove_dir_all(&data).ok();
+    assert!(data.path().join("runs.sqlite").is_file());
 }
 
 #[test]
 fn dataset_writes_a_safetensors_file_readable_without_rust() {
-    let path = std::env::temp_dir().join(format!("gyro-ds-{}.safetensors", std::process::id()));
+    let dir = temp_dir("cli-dataset");
+    let path = dir.path().join("mixed.safetensors");
     let out = gyro(&[
         "dataset",
         "--preset",
@@ -203,11 +199,7 @@ fn dataset_writes_a_safetensors_file_readable_without_rust() {
         "-o",
         path.to_str().unwrap(),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_ok(&out);
     // The safetensors layout: 8-byte little-endian header length, then a JSON header.
     let bytes = std::fs::read(&path).unwrap();
     let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
@@ -239,9 +231,8 @@ fn dataset_writes_a_safetensors_file_readable_without_rust() {
 
 #[test]
 fn train_writes_a_complete_run_directory_and_rejects_bad_settings() {
-    let dir = std::env::temp_dir().join(format!("gyro-train-cli-{}", std::process::id()));
-    let ds = dir.join("tiny.safetensors");
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = temp_dir("cli-train");
+    let ds = dir.path().join("tiny.safetensors");
     assert!(gyro(&[
         "dataset",
         "--preset",
@@ -253,7 +244,7 @@ fn train_writes_a_complete_run_directory_and_rejects_bad_settings() {
     ])
     .status
     .success());
-    let out_dir = dir.join("run");
+    let out_dir = dir.path().join("run");
     let out = gyro(&[
         "train",
         "--algo",
@@ -273,11 +264,7 @@ fn train_writes_a_complete_run_directory_and_rejects_bad_settings() {
         "checkpoint_every=10",
         "log_every=10",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_ok(&out);
     for f in [
         "metrics.jsonl",
         "report.json",
@@ -347,13 +334,12 @@ fn train_writes_a_complete_run_directory_and_rejects_bad_settings() {
         assert_eq!(out.status.code(), Some(2), "{bad:?}: {stderr}");
         assert!(!stderr.contains("panicked"), "{stderr}");
     }
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
 fn train_online_from_scratch_under_randomization_records_it_and_env_steps() {
-    let dir = std::env::temp_dir().join(format!("gyro-train-rand-{}", std::process::id()));
-    let out_dir = dir.join("run");
+    let dir = temp_dir("cli-train-rand");
+    let out_dir = dir.path().join("run");
     let common = [
         "train",
         "--algo",
@@ -378,11 +364,7 @@ fn train_online_from_scratch_under_randomization_records_it_and_env_steps() {
     let mut args = common.to_vec();
     args.extend(["--randomization", "report"]);
     let out = gyro(&args);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_ok(&out);
     let run: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out_dir.join("run.json")).unwrap()).unwrap();
     assert_eq!(run["train"]["env"]["randomization"], "report");
@@ -406,5 +388,73 @@ fn train_online_from_scratch_under_randomization_records_it_and_env_steps() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{stderr}");
     assert!(stderr.contains("wobbly"), "{stderr}");
-    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `gyro-server GLOBAL… up --duration SECONDS` on free loopback ports with a fresh data dir
+/// and `UP_ARGS…`; returns its output and the data dir.
+fn up_for(
+    seconds: &str,
+    global: &[&str],
+    up_args: &[&str],
+    envs: &[(&str, &str)],
+) -> (Output, tempfile::TempDir) {
+    let data = temp_dir("cli-up");
+    let mut args = global.to_vec();
+    args.extend(["up", "--duration", seconds]);
+    args.extend(["--listen", "127.0.0.1:0", "--http", "127.0.0.1:0"]);
+    args.extend(["--data", data.path().to_str().unwrap()]);
+    args.extend(up_args);
+    (gyro_with(&args, envs), data)
+}
+
+/// `up` for a moment without a run, with `RUST_LOG=info`: a command that logs, starts and stops
+/// by itself.
+fn briefly_up(global: &[&str], envs: &[(&str, &str)]) -> Output {
+    let mut envs = envs.to_vec();
+    envs.push(("RUST_LOG", "info"));
+    let (out, _data) = up_for("0.2", global, &["--no-default-run"], &envs);
+    assert_ok(&out);
+    out
+}
+
+#[test]
+fn log_format_json_writes_one_json_object_per_stderr_line() {
+    for out in [
+        briefly_up(&["--log-format", "json"], &[]),
+        briefly_up(&[], &[("GYRO_LOG_FORMAT", "json")]),
+    ] {
+        let stderr = String::from_utf8(out.stderr).unwrap();
+        let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
+        assert!(!lines.is_empty(), "no log lines");
+        let messages: Vec<String> = lines
+            .iter()
+            .map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l)
+                    .unwrap_or_else(|e| panic!("not a JSON line ({e}): {l:?}"));
+                assert!(v["level"].is_string() && v["timestamp"].is_string(), "{l}");
+                v["fields"]["message"]
+                    .as_str()
+                    .unwrap_or_default()
+                    .to_string()
+            })
+            .collect();
+        assert!(
+            messages.iter().any(|m| m == "learner ready"),
+            "{messages:?}"
+        );
+    }
+    let bad = gyro(&["--log-format", "xml", "eval", "--trials", "1"]);
+    assert_eq!(bad.status.code(), Some(2));
+}
+
+#[test]
+fn piped_text_logs_carry_no_colour_codes() {
+    let out = briefly_up(&[], &[]);
+    let stderr = String::from_utf8(out.stderr).unwrap();
+    assert!(stderr.contains("learner ready"), "{stderr}");
+    assert!(!stderr.contains("\x1b["), "ANSI escapes in {stderr:?}");
+    assert!(
+        serde_json::from_str::<serde_json::Value>(stderr.lines().next().unwrap()).is_err(),
+        "text, not JSON: {stderr}"
+    );
 }

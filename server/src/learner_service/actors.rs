@@ -28,7 +28,7 @@ use gyro_sim::{ACT_DIM, OBS_DIM};
 use serde::Serialize;
 use tokio::sync::{mpsc, oneshot};
 
-use super::manager::ApiError;
+use super::error::ApiError;
 
 /// Most observation rows one Act may carry.
 pub const MAX_ACT_ROWS: usize = 16_384;
@@ -158,7 +158,7 @@ impl RunPort {
                     ACT_TIMEOUT.as_secs()
                 ))
             })??
-            .map_err(ApiError::Internal)?;
+            .map_err(ApiError::internal)?;
         self.stats.act_requests.fetch_add(1, Ordering::Relaxed);
         self.stats
             .act_rows

@@ -1,147 +1,32 @@
-//! `sim`: the batched simulator served over gRPC (`gyro.sim.v1.Simulator`).
-//!
-//! The wire contract (lifecycle, autoreset, error codes, limits) is documented in
-//! `proto/proto/gyro/sim/v1/sim.proto`; this module implements it on [`BatchEnv`].
+//! [`SimService`]: `gyro.sim.v1.Simulator` on [`BatchEnv`] — the registry of batches, unary
+//! calls and the pipelined `Session` stream with in-band errors — and [`LocalSession`], the same
+//! session handler without the network.
 //!
 //! All state lives in a [`SimService`] (no globals): a registry of batches, each behind its own
 //! mutex so that calls on one batch are applied one at a time while different batches step in
 //! parallel. Stepping a large batch runs on tokio's blocking pool so the reactor keeps serving
 //! other calls; small batches (at most [`INLINE_WORK`] instance-substeps) step inline, where a
 //! thread hop would cost more than the step.
-//!
-//! [`serve`] runs the service, with gRPC health checking and reflection, on a bound listener
-//! until a shutdown future completes; [`run`] is the `gyro-server sim` command around it.
 
 use std::collections::{HashMap, HashSet};
-use std::future::Future;
-use std::net::SocketAddr;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
-use std::time::Duration;
 
-use anyhow::Context;
-use clap::Args;
 use gyro_proto::sim::v1 as pb;
-use gyro_proto::sim::v1::simulator_server::{Simulator, SimulatorServer};
+use gyro_proto::sim::v1::simulator_server::Simulator;
 use gyro_sim::{BatchEnv, EnvConfig, SimError, StepBuffers, ACT_DIM, OBS_DIM};
-use tokio::net::TcpListener;
 use tokio::sync::{mpsc, watch};
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::Stream;
-use tonic::transport::server::TcpIncoming;
 use tonic::{Request, Response, Status, Streaming};
 
-/// Default `--max-instances`.
-pub const DEFAULT_MAX_INSTANCES: usize = 65_536;
-/// Default `--max-batches`.
-pub const DEFAULT_MAX_BATCHES: usize = 64;
-/// Default `--max-total-instances` (about 200 MB of simulator state).
-pub const DEFAULT_MAX_TOTAL_INSTANCES: usize = 1 << 20;
-/// Default `--max-message-bytes`: 8 MiB, room for a 65536-instance step (2.8 MB) with margin.
-pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 8 << 20;
+use super::config::SimConfig;
+
 /// Batches whose count × substeps is at most this step on the calling task.
 pub const INLINE_WORK: usize = 4096;
-/// How long `gyro-server sim` waits for open calls to finish after a shutdown signal.
-const SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
 /// Responses a session buffers for a client that does not read them yet.
 const SESSION_BUFFER: usize = 64;
-
-/// Arguments of `gyro-server sim`.
-#[derive(Args, Debug, Clone)]
-pub struct SimArgs {
-    /// Address to listen on (port 0: any free port; the chosen address is printed on stdout).
-    #[arg(long, env = "GYRO_SIM_LISTEN", default_value = "127.0.0.1:50051")]
-    pub listen: SocketAddr,
-    /// Largest number of instances in one batch.
-    #[arg(long, default_value_t = DEFAULT_MAX_INSTANCES)]
-    pub max_instances: usize,
-    /// Largest number of batches open at once on this server.
-    #[arg(long, default_value_t = DEFAULT_MAX_BATCHES)]
-    pub max_batches: usize,
-    /// Largest number of instances over all open batches.
-    #[arg(long, default_value_t = DEFAULT_MAX_TOTAL_INSTANCES)]
-    pub max_total_instances: usize,
-    /// Threads stepping each batch: 1 steps on one thread, k > 1 on a pool of k per batch, 0 on
-    /// a pool shared by all batches (one thread per core).
-    #[arg(long, env = "GYRO_SIM_BATCH_THREADS", default_value_t = 1)]
-    pub batch_threads: usize,
-    /// Largest gRPC message received or sent, in bytes (must fit a max-instances step).
-    #[arg(long, default_value_t = DEFAULT_MAX_MESSAGE_BYTES)]
-    pub max_message_bytes: usize,
-}
-
-/// Limits and settings of a [`SimService`].
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct SimConfig {
-    pub max_instances: usize,
-    pub max_batches: usize,
-    pub max_total_instances: usize,
-    pub batch_threads: usize,
-    pub max_message_bytes: usize,
-}
-
-impl Default for SimConfig {
-    fn default() -> Self {
-        SimConfig {
-            max_instances: DEFAULT_MAX_INSTANCES,
-            max_batches: DEFAULT_MAX_BATCHES,
-            max_total_instances: DEFAULT_MAX_TOTAL_INSTANCES,
-            batch_threads: 1,
-            max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
-        }
-    }
-}
-
-impl From<&SimArgs> for SimConfig {
-    fn from(a: &SimArgs) -> Self {
-        SimConfig {
-            max_instances: a.max_instances,
-            max_batches: a.max_batches,
-            max_total_instances: a.max_total_instances,
-            batch_threads: a.batch_threads,
-            max_message_bytes: a.max_message_bytes,
-        }
-    }
-}
-
-/// Upper bound of the encoded size of an `count`-instance step response, wrapped in a
-/// `SessionResponse` (see the limits in sim.proto).
-pub fn step_message_bytes(count: usize) -> usize {
-    count * (OBS_DIM * 4 + 4 + 3) + 64
-}
-
-impl SimConfig {
-    /// Checks the limits are consistent: every batch the server accepts can be stepped.
-    pub fn validate(&self) -> anyhow::Result<()> {
-        let max = gyro_sim::batch::MAX_BATCH;
-        anyhow::ensure!(
-            (1..=max).contains(&self.max_instances),
-            "--max-instances must be in 1..={max}, got {}",
-            self.max_instances
-        );
-        anyhow::ensure!(self.max_batches >= 1, "--max-batches must be at least 1");
-        anyhow::ensure!(
-            self.max_total_instances >= self.max_instances,
-            "--max-total-instances ({}) must be at least --max-instances ({})",
-            self.max_total_instances,
-            self.max_instances
-        );
-        anyhow::ensure!(
-            self.batch_threads <= 1024,
-            "--batch-threads must be at most 1024, got {}",
-            self.batch_threads
-        );
-        let needed = step_message_bytes(self.max_instances);
-        anyhow::ensure!(
-            self.max_message_bytes >= needed,
-            "--max-message-bytes {} is too small for a {}-instance step ({needed} bytes)",
-            self.max_message_bytes,
-            self.max_instances
-        );
-        Ok(())
-    }
-}
 
 /// One batch and what is needed to step it without taking its lock.
 struct Batch {
@@ -194,6 +79,16 @@ fn sim_status(e: SimError) -> Status {
 fn internal(message: String) -> Status {
     tracing::error!("internal error: {message}");
     Status::internal(message)
+}
+
+/// A step or creation on the blocking pool that did not complete: cancelled (the runtime is
+/// shutting down) or panicked (a bug).
+fn unfinished(what: &str, e: tokio::task::JoinError) -> Status {
+    if e.is_cancelled() {
+        Status::cancelled(format!("{what} was cancelled: the server is shutting down"))
+    } else {
+        internal(format!("{what} failed: {e}"))
+    }
 }
 
 /// Parses `env_config_json`: empty is the default; unknown top-level keys are errors (a typo
@@ -337,7 +232,7 @@ impl SimService {
         } else {
             tokio::task::spawn_blocking(build)
                 .await
-                .map_err(|e| internal(format!("creating the batch failed: {e}")))?
+                .map_err(|e| unfinished("creating the batch", e))?
         }
         .map_err(sim_status)?;
         let id = self.inner.next_id.fetch_add(1, Ordering::Relaxed);
@@ -382,7 +277,7 @@ impl SimService {
         } else {
             tokio::task::spawn_blocking(run)
                 .await
-                .map_err(|e| internal(format!("stepping batch {id} failed: {e}")))?
+                .map_err(|e| unfinished(&format!("stepping batch {id}"), e))?
         }
     }
 
@@ -586,125 +481,9 @@ impl Simulator for SimService {
     }
 }
 
-/// Serves `gyro.sim.v1.Simulator`, gRPC health (SERVING) and reflection on `listener` until
-/// `shutdown` completes; then open sessions end, health turns NOT_SERVING, and it returns once
-/// the open calls are done.
-pub async fn serve<F>(listener: TcpListener, config: SimConfig, shutdown: F) -> anyhow::Result<()>
-where
-    F: Future<Output = ()> + Send + 'static,
-{
-    config.validate()?;
-    let limit = config.max_message_bytes;
-    let service = SimService::new(config);
-    let (health, health_service) = tonic_health::server::health_reporter();
-    health.set_serving::<SimulatorServer<SimService>>().await;
-    let reflection = || {
-        tonic_reflection::server::Builder::configure()
-            .register_encoded_file_descriptor_set(gyro_proto::FILE_DESCRIPTOR_SET)
-            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-    };
-    let reflection_v1 = reflection().build_v1()?;
-    let reflection_v1alpha = reflection().build_v1alpha()?;
-    let stopping = service.clone();
-    let signal = async move {
-        shutdown.await;
-        tracing::info!("sim service shutting down");
-        health
-            .set_not_serving::<SimulatorServer<SimService>>()
-            .await;
-        health
-            .set_service_status("", tonic_health::ServingStatus::NotServing)
-            .await;
-        stopping.begin_shutdown();
-    };
-    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
-    tonic::transport::Server::builder()
-        .http2_adaptive_window(Some(true))
-        .add_service(health_service)
-        .add_service(reflection_v1)
-        .add_service(reflection_v1alpha)
-        .add_service(
-            SimulatorServer::new(service)
-                .max_decoding_message_size(limit)
-                .max_encoding_message_size(limit),
-        )
-        .serve_with_incoming_shutdown(incoming, signal)
-        .await
-        .context("the gRPC server failed")
-}
-
-/// `gyro-server sim`: binds, prints `gyro-server sim listening on http://ADDR`, serves until
-/// Ctrl-C or SIGTERM (then waits up to 10 s for open calls).
-pub fn run(args: SimArgs) -> anyhow::Result<()> {
-    let config = SimConfig::from(&args);
-    config.validate()?;
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .context("cannot start the async runtime")?;
-    runtime.block_on(async move {
-        let listener = TcpListener::bind(args.listen)
-            .await
-            .with_context(|| format!("cannot listen on {}", args.listen))?;
-        let addr = listener.local_addr()?;
-        println!("gyro-server sim listening on http://{addr}");
-        tracing::info!(%addr, ?config, "sim service ready");
-        let (stop_tx, stop_rx) = watch::channel(false);
-        tokio::spawn(async move {
-            crate::shutdown::signal().await;
-            stop_tx.send_replace(true);
-        });
-        let mut stop = stop_rx.clone();
-        let signalled = async move {
-            let _ = stop.wait_for(|s| *s).await;
-        };
-        let mut stop = stop_rx;
-        let deadline = async move {
-            let _ = stop.wait_for(|s| *s).await;
-            tokio::time::sleep(SHUTDOWN_GRACE).await;
-        };
-        tokio::select! {
-            r = serve(listener, config, signalled) => r,
-            _ = deadline => {
-                tracing::warn!("open calls did not finish within {SHUTDOWN_GRACE:?}; exiting");
-                Ok(())
-            }
-        }
-    })
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn default_limits_fit_a_full_step_in_a_message() {
-        SimConfig::default().validate().unwrap();
-        assert!(step_message_bytes(DEFAULT_MAX_INSTANCES) < 4 << 20);
-        let small = SimConfig {
-            max_message_bytes: 1 << 20,
-            ..SimConfig::default()
-        };
-        assert!(small.validate().is_err());
-    }
-
-    #[test]
-    fn step_message_bound_holds_for_an_encoded_message() {
-        for n in [1usize, 7, 1000] {
-            let msg = pb::SessionResponse {
-                sequence: u64::MAX,
-                response: Some(pb::session_response::Response::Step(pb::StepResponse {
-                    observations: vec![1.0; n * OBS_DIM],
-                    rewards: vec![1.0; n],
-                    terminated: vec![1; n],
-                    truncated: vec![1; n],
-                    first: vec![1; n],
-                })),
-            };
-            let len = prost::Message::encoded_len(&msg);
-            assert!(len <= step_message_bytes(n), "{n}: {len}");
-        }
-    }
 
     #[test]
     fn env_config_json_rejects_typos_and_accepts_partial_objects() {

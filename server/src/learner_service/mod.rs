@@ -1,22 +1,38 @@
-//! `learner`: the learner service — run manager, run store, gRPC (`gyro.learner.v1.Learner`)
-//! and HTTP (JSON API, Server-Sent Events, Prometheus, dashboard) in one process.
+//! The learner service — run manager, run store, gRPC (`gyro.learner.v1.Learner`) and HTTP
+//! (JSON API, Server-Sent Events, Prometheus, dashboard) in one process.
 //!
-//! - [`spec`]: a run's spec and its validation into a training plan;
-//! - [`store`]: SQLite (runs and metric events) under `--data DIR`;
-//! - [`manager`]: run threads, cancellation, the queue, watchers, resume after restart;
-//! - [`actors`]: the hand-off of Act and PushTransitions to a run's thread;
-//! - [`grpc`]: the gRPC service; [`http`]: the axum router; [`auth`]: the bearer token.
+//! | module | what |
+//! |---|---|
+//! | [`spec`] | a run's spec and its validation into a training plan |
+//! | [`store`] | SQLite (runs and metric events) under `--data DIR` |
+//! | [`manager`] | the run manager: state, start / stop / get / list, the queue and scheduler, resume after restart |
+//! | [`run_thread`] | a run's thread: preparing and training it, its reports, its metric sink |
+//! | [`watch`] | following a run (WatchRun, SSE): stored backlog, then live events |
+//! | [`policy`] | GetPolicy: the latest checkpoint's files |
+//! | [`views`] | a run as both APIs show it |
+//! | [`error`] | [`ApiError`](error::ApiError) and its one mapping to gRPC statuses and HTTP codes |
+//! | [`actors`] | the hand-off of Act and PushTransitions to a run's thread |
+//! | [`grpc`] | the gRPC service |
+//! | [`http`] | the axum router (JSON API, SSE, `/metrics`, `/healthz`, the dashboard) |
+//! | [`auth`] | the bearer token |
 //!
 //! [`serve`] runs both servers on bound listeners until a shutdown future completes;
-//! [`run`] is the `gyro-server learner` command around it, and `gyro-server up` reuses it.
+//! [`serve_until`] adds the process signals and the grace period
+//! ([`crate::util::shutdown::stop_and_wait`]); [`run`] is the `gyro-server learner` command
+//! around them, and `gyro-server up` reuses them.
 
 pub mod actors;
 pub mod auth;
+pub mod error;
 pub mod grpc;
 pub mod http;
 pub mod manager;
+pub mod policy;
+pub mod run_thread;
 pub mod spec;
 pub mod store;
+pub mod views;
+pub mod watch;
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -28,12 +44,13 @@ use anyhow::Context;
 use clap::Args;
 use gyro_proto::learner::v1::learner_server::LearnerServer;
 use tokio::net::TcpListener;
-use tokio::sync::watch;
 use tonic::transport::server::TcpIncoming;
 
 use auth::Token;
 use grpc::LearnerService;
 use manager::{Manager, ManagerConfig};
+
+use crate::util::shutdown::{stop_and_wait, stop_channel};
 
 /// Largest gRPC message, in bytes (GetPolicy carries whole networks).
 pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
@@ -139,14 +156,16 @@ where
 {
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<LearnerServer<LearnerService>>().await;
+    // Reflection lists what this server serves: the learner's own descriptors and health's.
     let reflection = || {
         tonic_reflection::server::Builder::configure()
-            .register_encoded_file_descriptor_set(gyro_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(gyro_proto::LEARNER_FILE_DESCRIPTOR_SET)
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
     };
     let reflection_v1 = reflection().build_v1()?;
     let reflection_v1alpha = reflection().build_v1alpha()?;
-    let (stop_tx, stop_rx) = watch::channel(false);
+    // Both servers stop on one signal, sent once the run manager and health know.
+    let (stop, stopped) = stop_channel();
     let stopping = manager.clone();
     tokio::spawn(async move {
         shutdown.await;
@@ -158,11 +177,8 @@ where
         health
             .set_service_status("", tonic_health::ServingStatus::NotServing)
             .await;
-        stop_tx.send_replace(true);
+        stop.stop();
     });
-    let stopped = |mut rx: watch::Receiver<bool>| async move {
-        let _ = rx.wait_for(|s| *s).await;
-    };
     let service = LearnerService::new(manager.clone(), token.clone());
     let grpc_server = tonic::transport::Server::builder()
         .add_service(health_service)
@@ -175,18 +191,18 @@ where
         )
         .serve_with_incoming_shutdown(
             TcpIncoming::from(grpc).with_nodelay(Some(true)),
-            stopped(stop_rx.clone()),
+            stopped.clone().wait(),
         );
     let app = http::router(manager.clone(), token);
-    let http_server = axum::serve(http, app).with_graceful_shutdown(stopped(stop_rx));
+    let http_server = axum::serve(http, app).with_graceful_shutdown(stopped.wait());
     let (g, h) = tokio::join!(grpc_server, http_server);
     g.context("the gRPC server failed")?;
     h.context("the HTTP server failed")?;
     Ok(())
 }
 
-/// Serves until `shutdown` (or a signal) and then gives open calls and run threads
-/// [`SHUTDOWN_GRACE`] to finish.
+/// Serves until `shutdown` (or Ctrl-C / SIGTERM), gives open calls [`SHUTDOWN_GRACE`] to
+/// finish ([`stop_and_wait`]), then waits as long again for the run threads.
 pub async fn serve_until<F>(
     manager: Arc<Manager>,
     token: Token,
@@ -197,28 +213,11 @@ pub async fn serve_until<F>(
 where
     F: Future<Output = ()> + Send + 'static,
 {
-    let (tx, rx) = watch::channel(false);
-    tokio::spawn(async move {
-        tokio::select! {
-            _ = shutdown => {}
-            _ = crate::shutdown::signal() => {}
-        }
-        tx.send_replace(true);
-    });
-    let mut signalled = rx.clone();
-    let mut deadline = rx;
-    let served = tokio::select! {
-        r = serve(manager.clone(), token, grpc, http, async move {
-            let _ = signalled.wait_for(|s| *s).await;
-        }) => r,
-        _ = async move {
-            let _ = deadline.wait_for(|s| *s).await;
-            tokio::time::sleep(SHUTDOWN_GRACE).await;
-        } => {
-            tracing::warn!("open calls did not finish within {SHUTDOWN_GRACE:?}; exiting");
-            Ok(())
-        }
-    };
+    let serving = manager.clone();
+    let served = stop_and_wait(shutdown, SHUTDOWN_GRACE, move |stop| {
+        serve(serving, token, grpc, http, stop.wait())
+    })
+    .await;
     manager.begin_shutdown();
     let joined = tokio::task::spawn_blocking(move || manager.join_runs(SHUTDOWN_GRACE))
         .await

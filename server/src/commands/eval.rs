@@ -1,65 +1,12 @@
-//! `rollout` and `eval`: one scenario trajectory, and the evaluation protocol, for a controller.
+//! `eval`: the evaluation protocol (spec §8: seeded trials, the §9 metrics) for a controller
+//! (`--policy fl`) or a trained run directory (`--checkpoint DIR`), as a table or JSON.
 
-use anyhow::{bail, Context};
-use clap::{Args, ValueEnum};
+use clap::Args;
 use gyro_sim::eval::{evaluate, EvalOptions, DEFAULT_EVAL_SEED, DEFAULT_TRIALS};
-use gyro_sim::{EnvConfig, FlController, Policy, Scenario};
+use gyro_sim::{EnvConfig, Policy};
 
-use crate::envargs::EnvArgs;
-
-/// The controllers these commands can run.
-pub fn policy_by_name(name: &str) -> anyhow::Result<Box<dyn Policy>> {
-    match name {
-        "fl" => Ok(Box::new(FlController::default())),
-        other => bail!("unknown policy `{other}` (known: fl; trained policies arrive with `--checkpoint` once the learner exists)"),
-    }
-}
-
-#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
-pub enum Format {
-    Json,
-    Csv,
-}
-
-#[derive(Args, Debug)]
-pub struct RolloutArgs {
-    /// Controller: fl (feedback linearization on the nominal model).
-    #[arg(long, default_value = "fl")]
-    pub policy: String,
-    /// Scenario: step, multi-step, sine, fl-check, varying-disk, varying-disk-fast.
-    #[arg(long, default_value = "step")]
-    pub scenario: String,
-    /// Output format on stdout. JSON keys: t, theta, theta_dot, phi, phi_dot, theta_ref, phi_ref,
-    /// omega, u_theta, u_phi (arrays of 441 numbers; s, rad, rad/s, V).
-    #[arg(long, value_enum, default_value = "json")]
-    pub format: Format,
-    /// Also draw the step response (angles and references, voltages below) to this SVG file.
-    #[arg(long, value_name = "FILE.svg")]
-    pub plot: Option<std::path::PathBuf>,
-    #[command(flatten)]
-    pub env: EnvArgs,
-}
-
-pub fn rollout(args: RolloutArgs) -> anyhow::Result<()> {
-    let scenario = Scenario::by_name(&args.scenario)?;
-    let config = args.env.apply(scenario.config.clone())?;
-    let mut policy = policy_by_name(&args.policy)?;
-    let scenario = Scenario { config, ..scenario };
-    let traj = scenario.rollout(policy.as_mut(), |_| {})?;
-    if let Some(path) = &args.plot {
-        crate::plot::step_response(
-            path,
-            &traj,
-            &format!("{} — {}", scenario.name, policy.name()),
-        )
-        .with_context(|| format!("cannot draw {}", path.display()))?;
-    }
-    match args.format {
-        Format::Json => println!("{}", serde_json::to_string(&traj)?),
-        Format::Csv => print!("{}", traj.to_csv()),
-    }
-    Ok(())
-}
+use super::rollout::policy_by_name;
+use crate::util::envargs::EnvArgs;
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
@@ -88,13 +35,13 @@ pub struct EvalArgs {
     pub env: EnvArgs,
 }
 
-pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
+pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let env = args.env.apply(EnvConfig::default())?;
     let mut trained_algo: Box<dyn gyro_learner::algo::Algorithm>;
     let loaded = args
         .checkpoint
         .as_deref()
-        .map(crate::train_cmd::load_trained)
+        .map(crate::commands::train::load_trained)
         .transpose()?;
     let mut trained;
     let mut fl;
