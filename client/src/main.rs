@@ -98,7 +98,8 @@ enum RunsCommand {
 
 #[derive(Args, Debug)]
 struct StartArgs {
-    /// Algorithm (bc; trqam, qam, … when the server has them).
+    /// Algorithm, as the server's registry names it (`gyro-server algorithms`; bc, qam, trqam,
+    /// fql, sac, td3, parpi, td3bc).
     #[arg(long)]
     algo: String,
     /// Offline data: a preset (fl-expert, fl-noisy, random, mixed) or a file in the server's
@@ -117,6 +118,14 @@ struct StartArgs {
     /// algorithm's keys such as hidden=16x2, and dataset_episodes).
     #[arg(long = "set", value_name = "KEY=VALUE", num_args = 1..)]
     settings: Vec<String>,
+    /// Domain randomization of the online environment and of every evaluation: none, report or
+    /// original-code (the same as `--env '{"randomization": "PRESET"}'`).
+    #[arg(long, value_name = "PRESET")]
+    randomization: Option<String>,
+    /// Environment fields as a JSON object (randomization, friction, disk_variation, …) over the
+    /// dataset's environment or the nominal model.
+    #[arg(long, value_name = "JSON")]
+    env: Option<String>,
     /// Watch the run after starting it.
     #[arg(long)]
     watch: bool,
@@ -348,6 +357,22 @@ fn print_run(r: &pb::Run, json: bool) {
     }
 }
 
+/// The run spec's `env_json`: the `--env` object with `--randomization` over it ("" for none).
+fn env_json(env: Option<&str>, randomization: Option<&str>) -> anyhow::Result<String> {
+    let mut fields: serde_json::Map<String, serde_json::Value> = match env {
+        Some(json) => serde_json::from_str(json).context("--env must be a JSON object")?,
+        None => serde_json::Map::new(),
+    };
+    if let Some(preset) = randomization {
+        fields.insert("randomization".into(), preset.into());
+    }
+    Ok(if fields.is_empty() {
+        String::new()
+    } else {
+        serde_json::Value::Object(fields).to_string()
+    })
+}
+
 fn parse_settings(settings: &[String]) -> anyhow::Result<HashMap<String, String>> {
     settings
         .iter()
@@ -516,6 +541,7 @@ async fn execute(cli: &Cli) -> Result<(), Failure> {
                 online_steps: a.online_steps,
                 seed: a.seed,
                 settings: parse_settings(&a.settings)?,
+                env_json: env_json(a.env.as_deref(), a.randomization.as_deref())?,
             };
             let req = client.request(pb::StartRunRequest { spec: Some(spec) });
             let run = client.inner.start_run(req).await?.into_inner();

@@ -2,7 +2,9 @@
 
 use clap::{Parser, Subcommand};
 // The commands live in the library (src/lib.rs), which the fuzz targets and tests link too.
-use gyro_server::commands::{bench, compare, dataset, eval, health, rollout, train, up};
+use gyro_server::commands::{
+    algorithms, bench, compare, dataset, eval, health, rollout, train, up,
+};
 use gyro_server::util::logging::{self, LogFormat};
 use gyro_server::{learner_service, sim_service};
 
@@ -45,6 +47,8 @@ enum Command {
     Learner(learner_service::LearnerArgs),
     /// Train a controller (offline on a dataset, then online in the simulator) into a run directory.
     Train(train::TrainArgs),
+    /// List the algorithms of this build, or one algorithm's settings with their defaults.
+    Algorithms(algorithms::AlgorithmsArgs),
     /// Compare finished run directories: a table beside the report's TD3 and FL columns, learning
     /// curves and the KL-tracking plot.
     Compare(compare::CompareArgs),
@@ -58,7 +62,7 @@ enum Command {
 
 fn main() -> std::process::ExitCode {
     // candle sizes each matmul's thread team from RAYON_NUM_THREADS. The learners' updates run
-    // their independent parts on threads of their own (see gyro_learner::algos::common), which
+    // their independent parts on threads of their own (see gyro_learner::algos::adjoint), which
     // beats splitting every small matmul across cores (TRQAM 256×3 on 2 cores: 11.6 against
     // 6.4 updates/s, BENCHMARKS.md), so one thread per matmul is the default. Set before any
     // thread exists; the simulator's pools are sized explicitly and are not affected.
@@ -76,6 +80,7 @@ fn main() -> std::process::ExitCode {
         Command::Learner(args) => learner_service::run(args),
         Command::Dataset(args) => dataset::run(args),
         Command::Train(args) => train::run(args),
+        Command::Algorithms(args) => algorithms::run(args),
         Command::Compare(args) => compare::run(args),
         Command::Health(args) => return health::run(args),
     };

@@ -233,7 +233,10 @@ pub fn learner_input(data: &[u8]) -> Outcome {
     match mode % 8 {
         0 => match lpb::StartRunRequest::decode(body) {
             Ok(req) => match req.spec {
-                Some(s) => check_plan(&crate::learner_service::grpc::spec_from_pb(s), &mut outcome),
+                Some(s) => match crate::learner_service::grpc::spec_from_pb(s) {
+                    Ok(spec) => check_plan(&spec, &mut outcome),
+                    Err(_) => outcome.rejected += 1,
+                },
                 None => outcome.rejected += 1,
             },
             Err(_) => outcome.undecodable += 1,
@@ -369,6 +372,7 @@ pub fn learner_seeds() -> Vec<Vec<u8>> {
                         .iter()
                         .map(|(k, v)| (k.to_string(), v.to_string()))
                         .collect(),
+                    env_json: String::new(),
                 }),
             }
             .encode_to_vec(),

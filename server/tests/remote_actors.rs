@@ -55,6 +55,7 @@ fn spec(online_steps: u64, settings: &[(&str, &str)]) -> pb::RunSpec {
         online_steps: Some(online_steps),
         seed: Some(3),
         settings: s,
+        env_json: String::new(),
     }
 }
 

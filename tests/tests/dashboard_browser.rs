@@ -106,7 +106,24 @@ async fn drive(c: &Client, url: &str) {
     assert!(empty.is_displayed().await.unwrap(), "no runs yet");
 
     // Start a small BC run from the page's form: long enough (50 000 tiny updates) to watch.
-    set_field(c, "algo", "bc").await;
+    // The algorithm picker is the server's registry.
+    eventually(
+        Duration::from_secs(20),
+        "the algorithm picker to list the registry",
+        || async {
+            c.find(Locator::Css("#new-run [name=algo] option[value=td3bc]"))
+                .await
+                .ok()
+                .map(|_| ())
+        },
+    )
+    .await;
+    c.find(Locator::Css("#new-run [name=algo] option[value=bc]"))
+        .await
+        .unwrap()
+        .click()
+        .await
+        .unwrap();
     set_field(c, "offline_steps", "50000").await;
     set_field(c, "online_steps", "0").await;
     set_field(

@@ -306,3 +306,99 @@ pub fn load_trained(dir: &Path) -> Result<(Box<dyn Algorithm>, RunFile, PathBuf)
     algo.load(&checkpoint)?;
     Ok((algo, run, checkpoint))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use gyro_sim::config::Randomization;
+
+    /// The label of a run whose `run.json` holds the configuration the real builder records.
+    fn label_of(algo: &str, settings: &[(&str, &str)], randomization: Randomization) -> String {
+        let settings: Vec<(String, String)> = settings
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect();
+        let (_, algo_config) = registry::build(algo, &settings, 0).unwrap();
+        let mut train = TrainConfig::default();
+        train.env.randomization = randomization;
+        RunFile {
+            algo: algo.into(),
+            algo_config,
+            train,
+            dataset: None,
+            spec: None,
+        }
+        .label()
+    }
+
+    #[test]
+    fn methods_get_distinct_labels_and_seeds_share_one() {
+        let none = Randomization::None;
+        assert_eq!(label_of("td3", &[], none), "td3");
+        assert_eq!(label_of("td3", &[("preset", "report")], none), "td3-report");
+        assert_eq!(label_of("sac", &[("hidden", "32x2")], none), "sac");
+        assert_eq!(
+            label_of(
+                "parpi",
+                &[("hidden", "32x2"), ("discrepancy", "hinge")],
+                none
+            ),
+            "parpi-hinge"
+        );
+        assert_eq!(
+            label_of(
+                "parpi",
+                &[("hidden", "32x2"), ("critic", "sql"), ("offline", "true")],
+                none
+            ),
+            "parpi-wd-sn-sql-brac"
+        );
+        let parpi = |settings: &[(&str, &str)]| {
+            let mut all = vec![("hidden", "32x2")];
+            all.extend_from_slice(settings);
+            label_of("parpi", &all, none)
+        };
+        assert_eq!(parpi(&[("discrepancy", "wd-gp")]), "parpi-wd-gp");
+        assert_eq!(
+            parpi(&[("discrepancy", "wd-gp"), ("gp_weight", "0.1")]),
+            "parpi-wd-gp@0.1"
+        );
+        assert_eq!(
+            parpi(&[
+                ("discrepancy", "wd-gp"),
+                ("gp_center", "0"),
+                ("gp_weight", "0.01")
+            ]),
+            "parpi-wd-gp0@0.01"
+        );
+        // The penalty's settings do not rename the other discrepancies; η does.
+        assert_eq!(
+            parpi(&[("gp_weight", "0.1"), ("langevin_step", "0.0015")]),
+            "parpi-wd-sn η=0.0015"
+        );
+        assert_eq!(
+            label_of(
+                "trqam",
+                &[("hidden", "32x2"), ("lambda_mode", "external")],
+                none
+            ),
+            "trqam-external"
+        );
+        assert_eq!(label_of("trqam", &[("hidden", "32x2")], none), "trqam");
+        assert_eq!(label_of("sac", &[("observation", "errors")], none), "sac");
+        assert_eq!(
+            label_of("sac", &[("observation", "raw")], none),
+            "sac obs=raw"
+        );
+        assert_eq!(
+            label_of("td3", &[("preset", "report")], Randomization::Report),
+            "td3-report [report]"
+        );
+    }
+
+    #[test]
+    fn checkpoint_steps_are_parsed() {
+        assert_eq!(checkpoint_step(Path::new("a/step-000000020")), Some(20));
+        assert_eq!(checkpoint_step(Path::new("a/.tmp-step-1")), None);
+    }
+}

@@ -9,7 +9,7 @@ use clap::Args;
 use gyro_learner::train::MetricEvent;
 use gyro_sim::EvalReport;
 
-use crate::commands::train::RunFile;
+use gyro_learner::run::RunFile;
 
 #[derive(Args, Debug)]
 pub struct CompareArgs {
@@ -46,71 +46,12 @@ fn read_run(dir: &Path) -> anyhow::Result<Run> {
         .map(serde_json::from_str::<MetricEvent>)
         .collect::<Result<Vec<_>, _>>()
         .with_context(|| format!("{}: bad metrics.jsonl", dir.display()))?;
-    let label = run_label(&run);
+    let label = run.label();
     Ok(Run {
         label,
         report,
         events,
     })
-}
-
-/// The group a run belongs to: its algorithm and the settings that make it a different method
-/// (TRQAM's λ mode, ParPI's discrepancy/critic/offline variant, TD3's report preset), plus the
-/// randomization when it is not the nominal model. Seeds of one method share a label.
-fn run_label(run: &RunFile) -> String {
-    let cfg = &run.algo_config;
-    let text = |key: &str| cfg.get(key).and_then(|v| v.as_str()).unwrap_or_default();
-    let mut label = run.algo.clone();
-    match run.algo.as_str() {
-        "trqam" if !text("lambda_mode").is_empty() && text("lambda_mode") != "internal" => {
-            label = format!("{label}-{}", text("lambda_mode"));
-        }
-        "parpi" => {
-            let default = gyro_learner::algos::parpi::ParpiConfig::default();
-            // A setting's value where it differs from the spec's default.
-            let changed = |key: &str, default: f64| {
-                cfg.get(key)
-                    .and_then(|v| v.as_f64())
-                    .filter(|v| *v != default)
-            };
-            label = format!("{label}-{}", text("discrepancy"));
-            if text("discrepancy") == "wd-gp" {
-                if let Some(c) = changed("gp_center", default.gp_center) {
-                    label.push_str(&format!("{c}"));
-                }
-                if let Some(w) = changed("gp_weight", default.gp_weight) {
-                    label.push_str(&format!("@{w}"));
-                }
-            }
-            if let Some(eta) = changed("langevin_step", default.langevin_step) {
-                label.push_str(&format!(" η={eta}"));
-            }
-            if text("critic") == "sql" {
-                label.push_str("-sql");
-            }
-            if cfg.get("offline").and_then(|v| v.as_bool()) == Some(true) {
-                label.push_str("-brac");
-            }
-        }
-        "td3" => {
-            let report = gyro_learner::algos::td3::Td3Config::report();
-            if cfg.get("actor_hidden") == serde_json::to_value(&report.actor_hidden).ok().as_ref() {
-                label.push_str("-report");
-            }
-        }
-        _ => {}
-    }
-    // Only the non-default features are named.
-    let features = crate::commands::train::recorded_observation(cfg)
-        .unwrap_or(gyro_learner::features::Observation::Raw);
-    if features != gyro_learner::features::Observation::default() {
-        label.push_str(&format!(" obs={}", features.name()));
-    }
-    let randomization = run.train.env.randomization;
-    if randomization != gyro_sim::config::Randomization::None {
-        label = format!("{label} [{}]", randomization.name());
-    }
-    label
 }
 
 /// What a learning curve is plotted against.
@@ -315,7 +256,7 @@ pub fn run(args: CompareArgs) -> anyhow::Result<()> {
         Axis::EnvSteps,
     );
     if !env_curves.is_empty() {
-        crate::util::plot::curves(
+        gyro_learner::plot::curves(
             &args.out.join("learning_curves_env_steps.svg"),
             &env_curves,
             "success rate (mean over seeds)",
@@ -329,7 +270,7 @@ pub fn run(args: CompareArgs) -> anyhow::Result<()> {
             |key| key == "eval/theta_mae" || key == "eval/phi_mae",
             Axis::EnvSteps,
         );
-        crate::util::plot::curves(
+        gyro_learner::plot::curves(
             &args.out.join("mae_env_steps.svg"),
             &mae_curves,
             "MAE, mean of θ and φ [rad] (mean over seeds)",
@@ -359,7 +300,7 @@ pub fn run(args: CompareArgs) -> anyhow::Result<()> {
         |key| key == "eval/success_rate",
         Axis::Updates,
     );
-    crate::util::plot::curves(
+    gyro_learner::plot::curves(
         &args.out.join("learning_curves.svg"),
         &curves,
         "success rate (mean over seeds)",
@@ -396,7 +337,7 @@ pub fn run(args: CompareArgs) -> anyhow::Result<()> {
             .iter()
             .flat_map(|(_, p)| p.iter().map(|q| q.1))
             .fold(eps * 1.5, f64::max);
-        crate::util::plot::curves(
+        gyro_learner::plot::curves(
             &args.out.join("kl_tracking.svg"),
             &kl,
             "KL EMA against the budget",
@@ -418,93 +359,4 @@ pub fn run(args: CompareArgs) -> anyhow::Result<()> {
     print!("{md}");
     println!("\nwrote {}", args.out.display());
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use gyro_learner::train::TrainConfig;
-    use gyro_sim::config::Randomization;
-
-    /// The label of a run whose `run.json` holds the configuration the real builder records.
-    fn label_of(algo: &str, settings: &[(&str, &str)], randomization: Randomization) -> String {
-        let settings: Vec<(String, String)> = settings
-            .iter()
-            .map(|(k, v)| (k.to_string(), v.to_string()))
-            .collect();
-        let (_, algo_config) = crate::commands::train::build_algorithm(algo, &settings, 0).unwrap();
-        let mut train = TrainConfig::default();
-        train.env.randomization = randomization;
-        run_label(&RunFile {
-            algo: algo.into(),
-            algo_config,
-            train,
-            dataset: None,
-        })
-    }
-
-    #[test]
-    fn methods_get_distinct_labels_and_seeds_share_one() {
-        let none = Randomization::None;
-        assert_eq!(label_of("td3", &[], none), "td3");
-        assert_eq!(label_of("td3", &[("preset", "report")], none), "td3-report");
-        assert_eq!(label_of("sac", &[("hidden", "32x2")], none), "sac");
-        assert_eq!(
-            label_of(
-                "parpi",
-                &[("hidden", "32x2"), ("discrepancy", "hinge")],
-                none
-            ),
-            "parpi-hinge"
-        );
-        assert_eq!(
-            label_of(
-                "parpi",
-                &[("hidden", "32x2"), ("critic", "sql"), ("offline", "true")],
-                none
-            ),
-            "parpi-wd-sn-sql-brac"
-        );
-        let parpi = |settings: &[(&str, &str)]| {
-            let mut all = vec![("hidden", "32x2")];
-            all.extend_from_slice(settings);
-            label_of("parpi", &all, none)
-        };
-        assert_eq!(parpi(&[("discrepancy", "wd-gp")]), "parpi-wd-gp");
-        assert_eq!(
-            parpi(&[("discrepancy", "wd-gp"), ("gp_weight", "0.1")]),
-            "parpi-wd-gp@0.1"
-        );
-        assert_eq!(
-            parpi(&[
-                ("discrepancy", "wd-gp"),
-                ("gp_center", "0"),
-                ("gp_weight", "0.01")
-            ]),
-            "parpi-wd-gp0@0.01"
-        );
-        // The penalty's settings do not rename the other discrepancies; η does.
-        assert_eq!(
-            parpi(&[("gp_weight", "0.1"), ("langevin_step", "0.0015")]),
-            "parpi-wd-sn η=0.0015"
-        );
-        assert_eq!(
-            label_of(
-                "trqam",
-                &[("hidden", "32x2"), ("lambda_mode", "external")],
-                none
-            ),
-            "trqam-external"
-        );
-        assert_eq!(label_of("trqam", &[("hidden", "32x2")], none), "trqam");
-        assert_eq!(label_of("sac", &[("observation", "errors")], none), "sac");
-        assert_eq!(
-            label_of("sac", &[("observation", "raw")], none),
-            "sac obs=raw"
-        );
-        assert_eq!(
-            label_of("td3", &[("preset", "report")], Randomization::Report),
-            "td3-report [report]"
-        );
-    }
 }

@@ -41,7 +41,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let loaded = args
         .checkpoint
         .as_deref()
-        .map(crate::commands::train::load_trained)
+        .map(gyro_learner::run::load_trained)
         .transpose()?;
     let mut trained;
     let mut fl;

@@ -49,7 +49,7 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
     let scenario = Scenario { config, ..scenario };
     let traj = scenario.rollout(policy.as_mut(), |_| {})?;
     if let Some(path) = &args.plot {
-        crate::util::plot::step_response(
+        gyro_learner::plot::step_response(
             path,
             &traj,
             &format!("{} — {}", scenario.name, policy.name()),

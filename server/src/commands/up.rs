@@ -53,6 +53,7 @@ pub fn default_spec() -> RunSpec {
         online_steps: Some(25_000),
         seed: Some(0),
         settings,
+        env: None,
     }
 }
 
@@ -131,8 +132,10 @@ mod tests {
             (3_000, 25_000)
         );
         assert_eq!(plan.train.num_envs, 4);
-        let algo: BTreeMap<_, _> = plan.algo_settings.iter().cloned().collect();
-        assert_eq!(algo.get("hidden").map(String::as_str), Some("64x2"));
-        assert_eq!(algo.get("critic_hidden").map(String::as_str), Some("64x2"));
+        assert_eq!(plan.algo_config["hidden"], serde_json::json!([64, 64]));
+        assert_eq!(
+            plan.algo_config["critic_hidden"],
+            serde_json::json!([64, 64])
+        );
     }
 }

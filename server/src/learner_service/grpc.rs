@@ -64,15 +64,24 @@ impl LearnerService {
     }
 }
 
-pub(crate) fn spec_from_pb(s: pb::RunSpec) -> RunSpec {
-    RunSpec {
+/// The run spec of a StartRun request; a malformed `env_json` is an INVALID_ARGUMENT message.
+pub(crate) fn spec_from_pb(s: pb::RunSpec) -> Result<RunSpec, String> {
+    let env = match s.env_json.trim() {
+        "" => None,
+        json => Some(
+            serde_json::from_str::<serde_json::Map<String, serde_json::Value>>(json)
+                .map_err(|e| format!("env_json must be a JSON object: {e}"))?,
+        ),
+    };
+    Ok(RunSpec {
         algo: s.algo,
         dataset: Some(s.dataset).filter(|d| !d.trim().is_empty()),
         offline_steps: s.offline_steps,
         online_steps: s.online_steps,
         seed: s.seed,
         settings: s.settings.into_iter().collect(),
-    }
+        env,
+    })
 }
 
 fn spec_to_pb(s: &RunSpec) -> pb::RunSpec {
@@ -83,6 +92,11 @@ fn spec_to_pb(s: &RunSpec) -> pb::RunSpec {
         online_steps: s.online_steps,
         seed: s.seed,
         settings: s.settings.clone().into_iter().collect(),
+        env_json: s
+            .env
+            .as_ref()
+            .map(|e| serde_json::Value::Object(e.clone()).to_string())
+            .unwrap_or_default(),
     }
 }
 
@@ -173,7 +187,7 @@ impl Learner for LearnerService {
             .into_inner()
             .spec
             .ok_or_else(|| Status::invalid_argument("StartRunRequest.spec is required"))?;
-        let spec = spec_from_pb(spec);
+        let spec = spec_from_pb(spec).map_err(Status::invalid_argument)?;
         let run = self.blocking(move |m| m.start(&spec)).await?;
         Ok(Response::new(run_to_pb(&run)))
     }

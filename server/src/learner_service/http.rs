@@ -6,6 +6,7 @@
 //! | `GET /` | the dashboard (one self-contained HTML page) |
 //! | `GET /healthz` | `{"status":"ok"}` (503 while shutting down) |
 //! | `GET /metrics` | Prometheus text format: server counters, each run's step and the newest value of each of its metric keys |
+//! | `GET /api/algorithms` | `[{"name","summary","defaults"}…]`: the algorithm registry, each with every setting's default |
 //! | `GET /api/runs` | `{"runs":[RUN…]}`, newest first |
 //! | `POST /api/runs` | body: a run spec (JSON) → 201 and the RUN |
 //! | `GET /api/runs/{id}` | the RUN |
@@ -15,7 +16,7 @@
 //! | `GET /api/runs/{id}/metrics?key=K[,K…]&after=SEQ&limit=N` | `{"run":ID,"events":[EVENT…]}` |
 //! | `GET /api/runs/{id}/events?after=SEQ&key=K[,K…]` | SSE: `run` events (the RUN, first, on every status change and last), `metric` events (an EVENT, SSE id = its sequence number; `Last-Event-ID` resumes after it), then `end` once the run is finished, failed or stopped |
 //!
-//! RUN = `{"id","spec":{"algo","dataset","offline_steps","online_steps","seed","settings"},
+//! RUN = `{"id","spec":{"algo","dataset","offline_steps","online_steps","seed","settings","env"},
 //! "status","created_unix_ms","updated_unix_ms","error","step","total_steps","last_seq",
 //! "resumes","stop_requested","final_success_rate"}` plus, while it runs, `"actors":{"mode",
 //! "act_requests","act_rows","transitions_accepted","transitions_rejected","open_streams",
@@ -185,6 +186,7 @@ pub fn router(manager: Arc<Manager>, token: Token) -> Router {
         .route("/", get(dashboard))
         .route("/healthz", get(healthz))
         .route("/metrics", get(prometheus))
+        .route("/api/algorithms", get(algorithms))
         .route("/api/runs", get(list_runs).post(start_run))
         .route("/api/runs/{id}", get(get_run))
         .route("/api/runs/{id}/stop", post(stop_run))
@@ -232,6 +234,16 @@ async fn healthz(State(state): State<AppState>) -> Response {
     } else {
         Json(json!({"status": "ok"})).into_response()
     }
+}
+
+/// The algorithm registry: name, one line and the default settings of each (the dashboard's
+/// picker; `gyro-server algorithms --json` prints the same).
+async fn algorithms() -> Response {
+    let all: Vec<serde_json::Value> = gyro_learner::algos::registry::REGISTRY
+        .iter()
+        .map(crate::commands::algorithms::describe)
+        .collect();
+    Json(all).into_response()
 }
 
 async fn list_runs(State(state): State<AppState>) -> Result<Response, HttpError> {

@@ -31,7 +31,7 @@
 //! [`RemoteEnv`]: crate::remote_env::RemoteEnv
 
 use std::collections::{HashMap, HashSet, VecDeque};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, Weak};
 use std::thread::JoinHandle;
@@ -127,15 +127,6 @@ pub fn valid_id(id: &str) -> bool {
             && n.bytes().all(|b| b.is_ascii_digit())
             && !n.starts_with('0')
     })
-}
-
-/// The update count of a `step-N` checkpoint directory.
-pub(super) fn checkpoint_step(dir: &Path) -> Option<u64> {
-    dir.file_name()?
-        .to_str()?
-        .strip_prefix("step-")?
-        .parse()
-        .ok()
 }
 
 impl Manager {
@@ -479,7 +470,5 @@ mod tests {
         ] {
             assert!(!valid_id(bad), "{bad}");
         }
-        assert_eq!(checkpoint_step(Path::new("a/step-000000020")), Some(20));
-        assert_eq!(checkpoint_step(Path::new("a/.tmp-step-1")), None);
     }
 }

@@ -3,8 +3,9 @@
 //! (the checkpoint's update count), or just "unchanged" when the caller already has it.
 
 use super::error::ApiError;
-use super::manager::{checkpoint_step, Manager};
-use crate::commands::train::RunFile;
+use super::manager::Manager;
+use gyro_learner::run::checkpoint_step;
+use gyro_learner::run::RunFile;
 use gyro_learner::train::latest_checkpoint;
 
 /// The latest checkpoint's policy files (see GetPolicy).

@@ -1,11 +1,11 @@
 //! A run's thread: prepares the run from its spec (resuming from its latest checkpoint), trains
-//! it with the learner's [`Trainer`], writes its reports and plots, and records how it ended.
+//! it through the one orchestration ([`gyro_learner::run::execute`]: the learner's trainer, reports
+//! and plots, the same as `gyro-server train`), and records how it ended.
 //!
 //! [`Manager::run_thread`] is what the scheduler starts for every run; it catches a panic, turns
 //! the outcome into the run's final status (finished, failed, stopped — or none when the server
 //! is shutting down, so the run resumes at the next start), frees the slot and schedules the next
-//! queued run. `execute` does the work: the environment is the in-process simulator
-//! ([`LocalEnv`]), remote simulator servers ([`RemoteEnv`], with `--sim URL…`) or none at all
+//! queued run. `execute` does the work: the environment is the in-process simulator, remote simulator servers ([`RemoteEnv`], with `--sim URL…`) or none at all
 //! (`actors=remote`: remote actors push the experience, see [`super::actors`]).
 //!
 //! Its [`MetricSink`] ([`RunSink`]) writes every event to the store, `metrics.jsonl` and a
@@ -24,20 +24,18 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use anyhow::Context;
-use gyro_learner::actors::{ActorHub, ActorMode};
-use gyro_learner::algo::AlgoPolicy;
-use gyro_learner::env::{EnvSource, LocalEnv};
-use gyro_learner::rng::seeded;
+use gyro_learner::actors::ActorHub;
+use gyro_learner::env::EnvSource;
+use gyro_learner::run::{self, RunDir, RunHooks};
 use gyro_learner::tensorboard::{event_files, EventWriter};
-use gyro_learner::train::{latest_checkpoint, MetricEvent, MetricSink, Trainer};
-use gyro_learner::{datagen, Dataset, LearnerError};
+use gyro_learner::train::{MetricEvent, MetricSink};
+use gyro_learner::LearnerError;
 
 use super::actors::ChannelHub;
-use super::manager::{checkpoint_step, lock, Manager};
-use super::spec::{self, DataChoice};
+use super::manager::{lock, Manager};
+use super::spec;
 use super::store::{RunRow, Status, StoredEvent};
 use super::watch::{Notice, BACKLOG_PAGE};
-use crate::commands::train::{build_algorithm, RunFile};
 use crate::remote_env::{RemoteEnv, StatusHandle};
 
 impl Manager {
@@ -106,8 +104,8 @@ impl Manager {
         self.schedule();
     }
 
-    /// Prepares and trains one run (resuming from its latest checkpoint if it has one) and writes
-    /// its reports; returns the final success rate.
+    /// Prepares and trains one run through the one orchestration ([`gyro_learner::run`]),
+    /// resuming from its latest checkpoint if it has one; returns the final success rate.
     fn execute(
         &self,
         id: &str,
@@ -118,58 +116,13 @@ impl Manager {
         let row = self.store.get(id)?.context("the run is not in the store")?;
         let plan = spec::plan(&row.spec, &self.config.data_dir).map_err(anyhow::Error::msg)?;
         let dir = self.run_dir(id);
-        let checkpoints = dir.join("checkpoints");
-        std::fs::create_dir_all(&checkpoints)
-            .with_context(|| format!("cannot create {}", checkpoints.display()))?;
-        let resume = latest_checkpoint(&checkpoints).filter(|c| checkpoint_step(c).is_some());
-        let resume_step = resume.as_deref().and_then(checkpoint_step);
-        let dropped = self.store.truncate_after_step(id, resume_step)?;
-        if let (Some(r), Some(resume_step)) = (&resume, resume_step) {
-            tracing::info!(run = id, step = resume_step, dropped, checkpoint = %r.display(), "resuming");
+        let run_dir = RunDir::open(&dir)?;
+        let dropped = self.store.truncate_after_step(id, run_dir.resume_step)?;
+        if let (Some(r), Some(step)) = (&run_dir.resume, run_dir.resume_step) {
+            tracing::info!(run = id, step, dropped, checkpoint = %r.display(), "resuming");
         }
-        self.rewrite_jsonl(id, &dir.join("metrics.jsonl"))?;
+        self.rewrite_jsonl(id, &run_dir.metrics_path())?;
         let tensorboard = self.rewrite_tensorboard(&row, &dir)?;
-        // Tells the trainer (or the dataset generator) to stop when the run must.
-        let check = || !(cancel.load(Ordering::SeqCst) || self.is_shutting_down());
-        let mut train = plan.train.clone();
-        let dataset = match &plan.data {
-            DataChoice::None => None,
-            DataChoice::Preset(p) => Some(datagen::generate(p, |_| check())?),
-            DataChoice::File(path) => Some(Dataset::load(path)?),
-        };
-        if let Some(d) = &dataset {
-            train.env = d.meta.env_config.clone();
-        }
-        anyhow::ensure!(!cancel.load(Ordering::SeqCst), "stopped before training");
-        anyhow::ensure!(!self.is_shutting_down(), "shutting down");
-        let seed = train.seed;
-        let (mut algo, algo_config) = build_algorithm(&row.spec.algo, &plan.algo_settings, seed)?;
-        let run_file = RunFile {
-            algo: row.spec.algo.clone(),
-            algo_config,
-            train: train.clone(),
-            dataset: row.spec.dataset.clone(),
-        };
-        std::fs::write(
-            dir.join("run.json"),
-            serde_json::to_string_pretty(&run_file)?,
-        )?;
-        let mut env: Option<Box<dyn EnvSource>> =
-            if train.online_steps == 0 || train.actors == ActorMode::Remote {
-                None
-            } else if self.config.sim.is_empty() {
-                Some(Box::new(LocalEnv::new(
-                    train.env.clone(),
-                    train.num_envs,
-                    seed,
-                    1,
-                )?))
-            } else {
-                let mut remote =
-                    RemoteEnv::connect(&self.config.sim, train.env.clone(), train.num_envs, seed)?;
-                remote.observe(sims.clone());
-                Some(Box::new(remote))
-            };
         let mut sink = RunSink {
             manager: self,
             id: Arc::from(id),
@@ -178,63 +131,33 @@ impl Manager {
                 std::fs::OpenOptions::new()
                     .create(true)
                     .append(true)
-                    .open(dir.join("metrics.jsonl"))?,
+                    .open(run_dir.metrics_path())?,
             ),
             tensorboard,
         };
-        let mut progress = |_: u64, _: u64| check();
-        let report = Trainer {
-            config: train.clone(),
-            algo: algo.as_mut(),
-            sink: &mut sink,
-            checkpoint_dir: Some(checkpoints),
-            progress: &mut progress,
-            actors: Some(hub),
-        }
-        .run(
-            dataset.as_ref(),
-            env.as_mut().map(|e| e.as_mut() as &mut dyn EnvSource),
-            resume.as_deref(),
+        // Tells the trainer (or the dataset generator) to stop when the run must.
+        let mut progress =
+            |_: u64, _: u64| !(cancel.load(Ordering::SeqCst) || self.is_shutting_down());
+        let env = |config: &gyro_sim::EnvConfig, n: usize, seed: u64| {
+            if self.config.sim.is_empty() {
+                return run::local_env(config, n, seed);
+            }
+            let mut remote = RemoteEnv::connect(&self.config.sim, config.clone(), n, seed)
+                .map_err(|e| LearnerError::Invalid(format!("{e:#}")))?;
+            remote.observe(sims.clone());
+            Ok(Box::new(remote) as Box<dyn EnvSource>)
+        };
+        let report = run::execute(
+            &plan,
+            &run_dir,
+            RunHooks {
+                sink: &mut sink,
+                progress: &mut progress,
+                actors: Some(hub),
+                env: &env,
+                title_prefix: format!("{id} · "),
+            },
         )?;
-        drop(sink);
-        std::fs::write(
-            dir.join("report.json"),
-            serde_json::to_string_pretty(&report)?,
-        )?;
-        let title = format!(
-            "{} · {} · seed {} · {} offline + {} online steps",
-            id, row.spec.algo, seed, train.offline_steps, train.online_steps
-        );
-        std::fs::write(dir.join("report.md"), report.to_table(&title))?;
-        // Plots are a convenience: a failure is logged, the run still finished.
-        let curve: Vec<(f64, f64)> = self
-            .store
-            .events(id, 0, &["eval/success_rate".to_string()], usize::MAX)?
-            .iter()
-            .filter_map(|e| e.value.map(|v| (e.step as f64, v)))
-            .collect();
-        let label = row.spec.algo.clone();
-        let plots = crate::util::plot::learning_curve(
-            &dir.join("learning_curve.svg"),
-            &curve,
-            &format!("{id} {label} success rate"),
-        )
-        .and_then(|()| {
-            let mut policy = AlgoPolicy {
-                algo: algo.as_mut(),
-                rng: seeded(1),
-                label: label.clone(),
-            };
-            let traj = gyro_sim::Scenario::by_name("step")?.rollout(&mut policy, |_| {})?;
-            crate::util::plot::step_response(
-                &dir.join("step_response.svg"),
-                &traj,
-                &format!("step — {id} {label}"),
-            )
-        });
-        if let Err(e) = plots {
-            tracing::warn!(run = id, "plots not written: {e:#}");
-        }
         Ok(report.success_rate)
     }
 

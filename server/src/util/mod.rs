@@ -2,5 +2,4 @@
 
 pub mod envargs;
 pub mod logging;
-pub mod plot;
 pub mod shutdown;

@@ -1,5 +1,6 @@
 //! `bench`: throughput measurements that print a table or JSON (never timed inside tests).
 
+use gyro_learner::algos::registry;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
@@ -215,43 +216,6 @@ struct LearnerBenchReport {
     threads: String,
 }
 
-/// Multiply-adds of one MLP row forward, ×2 flops.
-fn mlp_flops(widths: &[usize]) -> f64 {
-    widths.windows(2).map(|w| 2.0 * (w[0] * w[1]) as f64).sum()
-}
-
-/// Spec §8's row-forward count of one update (forward = F, parameter backward = 2F, VJP = F).
-fn update_gflop(
-    algo: &str,
-    hidden: &[usize],
-    critics: usize,
-    batch: usize,
-    flow_steps: usize,
-) -> Option<f64> {
-    let (obs, act) = (gyro_sim::OBS_DIM, gyro_sim::ACT_DIM);
-    let widths = |input: usize, out: usize| {
-        let mut w = vec![input];
-        w.extend_from_slice(hidden);
-        w.push(out);
-        w
-    };
-    let fv = mlp_flops(&widths(obs + act + 1, act));
-    let fq = mlp_flops(&widths(obs + act, 1));
-    let (b, k, e) = (batch as f64, flow_steps as f64, critics as f64);
-    let rows_v_times_f = match algo {
-        "bc" => 3.0 * b * fv,
-        "qam" | "trqam" => {
-            // next-action ODE K·B; BC fit 3B; rollout (K−1)·B + B; adjoint VJPs 2K·B;
-            // AM loss v_θ with parameter gradients 3K·B and v_0 forward K·B
-            (k * b + 3.0 * b + (k - 1.0) * b + b + 2.0 * k * b + 3.0 * k * b + k * b) * fv
-                // target critic E·B, critic fit 3E·B, terminal ∇_a Q̄ 2E·B
-                + (e * b + 3.0 * e * b + 2.0 * e * b) * fq
-        }
-        _ => return None,
-    };
-    Some(rows_v_times_f / 1e9)
-}
-
 fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
     use gyro_learner::replay::Batch;
     use rand::Rng;
@@ -261,9 +225,10 @@ fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
     if args.batch == 0 || args.batch > 65_536 {
         anyhow::bail!("--batch must be in 1..=65536, got {}", args.batch);
     }
-    let hidden = gyro_learner::algos::bc::parse_hidden(&args.hidden)?;
+    let entry = registry::lookup(&args.algo)?;
     let mut settings: Vec<(String, String)> = vec![("hidden".into(), args.hidden.clone())];
-    if args.algo != "bc" {
+    // --hidden sizes every network of the algorithm, its critics too.
+    if entry.defaults().get("critic_hidden").is_some() {
         settings.push(("critic_hidden".into(), args.hidden.clone()));
     }
     if let Some(e) = args.critics {
@@ -275,13 +240,9 @@ fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
             .with_context(|| format!("setting `{s}` is not KEY=VALUE"))?;
         settings.push((k.to_string(), v.to_string()));
     }
-    let flow_steps = settings
-        .iter()
-        .rev()
-        .find(|(k, _)| k == "flow_steps")
-        .map_or(Ok(10), |(_, v)| v.parse::<usize>())
-        .context("flow_steps")?;
-    let (mut algo, _) = crate::commands::train::build_algorithm(&args.algo, &settings, 0)?;
+    let config = entry.configure(&settings)?;
+    let facts = entry.facts(&config, 1, args.batch)?;
+    let mut algo = registry::build_from_config(entry, &config, 0)?;
     let mut rng = gyro_learner::rng::seeded(7);
     let dev = candle_core::Device::Cpu;
     let b = args.batch;
@@ -311,12 +272,7 @@ fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
     }
     bar.finish_and_clear();
     let seconds = start.elapsed().as_secs_f64();
-    let critics = if args.algo == "bc" {
-        None
-    } else {
-        Some(args.critics.unwrap_or(2))
-    };
-    let gflop = update_gflop(&args.algo, &hidden, critics.unwrap_or(0), b, flow_steps);
+    let (critics, gflop) = (facts.critics, facts.gflop_per_update);
     let ups = updates as f64 / seconds;
     let report = LearnerBenchReport {
         algo: args.algo.clone(),
