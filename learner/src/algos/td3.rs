@@ -18,88 +18,40 @@
 //! ([`Td3Config::report`]). Batch size and warm-up belong to the loop:
 //! [`Td3Config::recommended_batch`] and [`Td3Config::recommended_warmup`] say what to set there
 //! (the report: `batch_size = 150`, `warmup_steps = 20 000 / num_envs`).
-use std::path::Path;
 
 use candle_core::Tensor;
 
 use super::kit::*;
 use super::registry::AlgoConfig;
-use crate::algo::{Algorithm, Metric};
+use crate::algo::Metric;
 use crate::error::{Context, Result};
-use crate::replay::Batch;
 use crate::rng::RunRng;
 
 pub use super::kit::{smoothed_target_action, Td3Config};
 
-/// The TD3 agent.
-pub struct Td3 {
-    core: DeterministicCore,
+/// TD3's actor objective: L_μ = −mean Q_1(s, μ(s)).
+pub struct Td3Objective;
+
+impl ActorObjective for Td3Objective {
+    const NAME: &'static str = "td3";
+    fn actor_loss(
+        &self,
+        _: &BatchTensors,
+        _: &Tensor,
+        q: &Tensor,
+    ) -> Result<(Tensor, Vec<Metric>)> {
+        Ok((q.mean_all().and_then(|q| q.neg()).ctx("L_μ")?, vec![]))
+    }
 }
+
+/// The TD3 agent: the deterministic-actor core (critic step, delayed actor step, Polyak) with
+/// TD3's objective.
+pub type Td3 = DeterministicAgent<Td3Objective>;
 
 impl Td3 {
     pub fn new(config: Td3Config, rng: &mut RunRng) -> Result<Td3> {
         let config_json = to_json(&config, "TD3")?;
-        Ok(Td3 {
-            core: DeterministicCore::new("td3", config, config_json, rng)?,
-        })
-    }
-
-    pub fn config(&self) -> &Td3Config {
-        self.core.config()
-    }
-
-    pub fn updates(&self) -> u64 {
-        self.core.updates()
-    }
-
-    /// The deterministic action for `[N, obs]` observations.
-    pub fn policy_action(&self, s: &Tensor) -> Result<Tensor> {
-        self.core.policy_action(s)
-    }
-}
-
-impl Algorithm for Td3 {
-    fn name(&self) -> &'static str {
-        "td3"
-    }
-
-    fn update(&mut self, batch: &Batch, rng: &mut RunRng) -> Result<Vec<Metric>> {
-        let bt = self.core.batch(batch)?;
-        // 1. critic on the smoothed clipped double-Q target
-        let (mut metrics, critic_skipped) = self.core.critic_step(&bt, rng)?;
-        let mut skipped = critic_skipped as u8;
-        // 2. delayed actor step on L_μ = −mean Q_1(s, μ(s)), then both Polyak updates
-        if self.core.actor_due() {
-            let a = self.core.actor_action(&bt.s)?;
-            let actor_loss = self
-                .core
-                .q1(&bt.s, &a)?
-                .mean_all()
-                .and_then(|q| q.neg())
-                .ctx("L_μ")?;
-            metrics.push(("train/actor_loss".to_string(), scalar(&actor_loss)?));
-            skipped += self.core.actor_step(&actor_loss)? as u8;
-        }
-        metrics.push(("train/nonfinite_grads".to_string(), skipped as f64));
-        Ok(metrics)
-    }
-
-    fn act(
-        &mut self,
-        observations: &[f32],
-        actions: &mut [f32],
-        rng: &mut RunRng,
-        explore: bool,
-    ) -> Result<()> {
-        self.core.act(observations, actions, rng, explore)
-    }
-
-    fn save(&self, dir: &Path) -> Result<()> {
-        self.core.save(dir)
-    }
-
-    fn load(&mut self, dir: &Path) -> Result<()> {
-        self.core.load(dir)
+        DeterministicAgent::with_objective(Td3Objective, config, config_json, rng)
     }
 }
 
@@ -150,6 +102,7 @@ impl AlgoConfig for Td3Config {
 mod tests {
     use super::super::kit::testkit::{bandit_batch, check_resume, vec_f64};
     use super::*;
+    use crate::algo::Algorithm;
     use crate::rng::seeded;
     use candle_core::{DType, Device};
     use gyro_sim::{ACT_DIM, OBS_DIM};

@@ -12,15 +12,13 @@
 //! dataset's statistics; the gyroscope's observation features are already bounded, so it is left
 //! out. Acting and exploration are TD3's.
 
-use std::path::Path;
-
+use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
 use super::kit::*;
 use super::registry::AlgoConfig;
-use crate::algo::{Algorithm, Metric};
+use crate::algo::Metric;
 use crate::error::{ensure, Context, Result};
-use crate::replay::Batch;
 use crate::rng::RunRng;
 
 /// TD3+BC hyperparameters: TD3's (the TD3 paper's defaults, or `preset=report`) and α.
@@ -70,74 +68,50 @@ impl AlgoConfig for Td3BcConfig {
     }
 }
 
-/// The TD3+BC agent.
-pub struct Td3Bc {
-    alpha: f64,
-    core: DeterministicCore,
+/// TD3+BC's actor objective: −λ mean Q_1(s, μ(s)) + mean ‖μ(s) − a‖², λ = α / sg(mean |Q_1|).
+pub struct Td3BcObjective {
+    pub alpha: f64,
 }
+
+impl ActorObjective for Td3BcObjective {
+    const NAME: &'static str = "td3bc";
+    fn actor_loss(
+        &self,
+        bt: &BatchTensors,
+        pi: &Tensor,
+        q: &Tensor,
+    ) -> Result<(Tensor, Vec<Metric>)> {
+        let q_scale = scalar(&q.abs().and_then(|q| q.mean_all()).ctx("mean |Q|")?)?;
+        let lambda = self.alpha / q_scale.max(1e-6);
+        let q_term = q
+            .mean_all()
+            .and_then(|q| q.affine(-lambda, 0.0))
+            .ctx("−λ Q")?;
+        let bc_term = (pi - &bt.a)
+            .and_then(|d| d.sqr())
+            .and_then(|d| d.sum_keepdim(1))
+            .and_then(|d| d.mean_all())
+            .ctx("‖μ(s) − a‖²")?;
+        let loss = (&q_term + &bc_term).ctx("L_μ")?;
+        let metrics = vec![
+            ("td3bc/bc_loss".to_string(), scalar(&bc_term)?),
+            ("td3bc/lambda".to_string(), lambda),
+        ];
+        Ok((loss, metrics))
+    }
+}
+
+/// The TD3+BC agent: TD3's deterministic-actor core with the objective above.
+pub type Td3Bc = DeterministicAgent<Td3BcObjective>;
 
 impl Td3Bc {
     pub fn new(config: Td3BcConfig, rng: &mut RunRng) -> Result<Td3Bc> {
         AlgoConfig::validate(&config)?;
         let config_json = to_json(&config, "TD3+BC")?;
-        Ok(Td3Bc {
+        let objective = Td3BcObjective {
             alpha: config.alpha,
-            core: DeterministicCore::new("td3bc", config.td3, config_json, rng)?,
-        })
-    }
-}
-
-impl Algorithm for Td3Bc {
-    fn name(&self) -> &'static str {
-        "td3bc"
-    }
-
-    fn update(&mut self, batch: &Batch, rng: &mut RunRng) -> Result<Vec<Metric>> {
-        let bt = self.core.batch(batch)?;
-        // 1. TD3's critic step
-        let (mut metrics, critic_skipped) = self.core.critic_step(&bt, rng)?;
-        let mut skipped = critic_skipped as u8;
-        // 2. delayed actor step on −λ mean Q_1(s, μ(s)) + mean ‖μ(s) − a‖², then the Polyak updates
-        if self.core.actor_due() {
-            let pi = self.core.actor_action(&bt.s)?;
-            let q = self.core.q1(&bt.s, &pi)?;
-            let q_scale = scalar(&q.abs().and_then(|q| q.mean_all()).ctx("mean |Q|")?)?;
-            let lambda = self.alpha / q_scale.max(1e-6);
-            let q_term = q
-                .mean_all()
-                .and_then(|q| q.affine(-lambda, 0.0))
-                .ctx("−λ Q")?;
-            let bc_term = (&pi - &bt.a)
-                .and_then(|d| d.sqr())
-                .and_then(|d| d.sum_keepdim(1))
-                .and_then(|d| d.mean_all())
-                .ctx("‖μ(s) − a‖²")?;
-            let loss = (&q_term + &bc_term).ctx("L_μ")?;
-            metrics.push(("train/actor_loss".to_string(), scalar(&loss)?));
-            metrics.push(("td3bc/bc_loss".to_string(), scalar(&bc_term)?));
-            metrics.push(("td3bc/lambda".to_string(), lambda));
-            skipped += self.core.actor_step(&loss)? as u8;
-        }
-        metrics.push(("train/nonfinite_grads".to_string(), skipped as f64));
-        Ok(metrics)
-    }
-
-    fn act(
-        &mut self,
-        observations: &[f32],
-        actions: &mut [f32],
-        rng: &mut RunRng,
-        explore: bool,
-    ) -> Result<()> {
-        self.core.act(observations, actions, rng, explore)
-    }
-
-    fn save(&self, dir: &Path) -> Result<()> {
-        self.core.save(dir)
-    }
-
-    fn load(&mut self, dir: &Path) -> Result<()> {
-        self.core.load(dir)
+        };
+        DeterministicAgent::with_objective(objective, config.td3, config_json, rng)
     }
 }
 
@@ -145,6 +119,7 @@ impl Algorithm for Td3Bc {
 mod tests {
     use super::super::kit::testkit::{bandit_batch, check_resume};
     use super::*;
+    use crate::algo::Algorithm;
     use crate::rng::seeded;
     use candle_core::{Device, Tensor};
     use gyro_sim::{ACT_DIM, OBS_DIM};
@@ -196,20 +171,7 @@ mod tests {
                 let bt = agent.core.batch(&batch).unwrap();
                 let pi = agent.core.actor_action(&bt.s).unwrap();
                 let q = agent.core.q1(&bt.s, &pi).unwrap();
-                let lambda = alpha
-                    / scalar(&q.abs().unwrap().mean_all().unwrap())
-                        .unwrap()
-                        .max(1e-6);
-                let loss = (q.mean_all().unwrap().affine(-lambda, 0.0).unwrap()
-                    + (&pi - &bt.a)
-                        .unwrap()
-                        .sqr()
-                        .unwrap()
-                        .sum_keepdim(1)
-                        .unwrap()
-                        .mean_all()
-                        .unwrap())
-                .unwrap();
+                let (loss, _) = agent.objective.actor_loss(&bt, &pi, &q).unwrap();
                 agent.core.actor_step(&loss).unwrap();
             }
             policy_mean(&mut agent)

@@ -1,8 +1,9 @@
 //! What the deterministic-actor algorithms (TD3, TD3+BC) share: TD3's configuration (the TD3
-//! paper's defaults and the report's preset), target policy smoothing, and the core that owns the
-//! actor μ_φ(s) = tanh(MLP(s)), its Polyak target, the twin critics and both optimizers, with the
-//! steps an update composes: the clipped double-Q critic step, the actor step on a loss the
-//! algorithm writes, and the Polyak updates.
+//! paper's defaults and the report's preset), target policy smoothing, the core that owns the
+//! actor μ_φ(s) = tanh(MLP(s)), its Polyak target, the twin critics and both optimizers, and the
+//! agent that runs one update: the clipped double-Q critic step, every `policy_delay`-th update
+//! the actor step on the algorithm's own objective ([`ActorObjective`]: all TD3 and TD3+BC differ
+//! in), then the Polyak updates.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -11,7 +12,7 @@ use candle_core::{DType, Device, Tensor};
 use gyro_sim::{ACT_DIM, OBS_DIM};
 use serde::{Deserialize, Serialize};
 
-use crate::algo::Metric;
+use crate::algo::{Algorithm, Metric};
 use crate::error::{ensure, invalid, Context, Result};
 use crate::nn::{Activation, Mlp, MlpConfig, MlpWeights};
 use crate::optim::{polyak_update, Adam, AdamConfig};
@@ -440,5 +441,95 @@ impl DeterministicCore {
             .load(&dir.join(format!("{p}.critic.adam.safetensors")))?;
         self.updates = counters[0];
         Ok(())
+    }
+}
+
+/// The actor's loss of a deterministic-actor algorithm, the one thing TD3 and TD3+BC differ in.
+pub trait ActorObjective: Send + 'static {
+    /// The algorithm's name (its checkpoints' prefix).
+    const NAME: &'static str;
+    /// L_μ from the batch, the actor's action a_π = μ_φ(s) (with its graph) and Q_1(s, a_π)
+    /// `[B, 1]` (critic weights detached); returns it with any telemetry of its own.
+    fn actor_loss(
+        &self,
+        bt: &BatchTensors,
+        pi: &Tensor,
+        q: &Tensor,
+    ) -> Result<(Tensor, Vec<Metric>)>;
+}
+
+/// A deterministic-actor agent: the [`DeterministicCore`] driven by an [`ActorObjective`].
+pub struct DeterministicAgent<O: ActorObjective> {
+    pub(crate) objective: O,
+    pub(crate) core: DeterministicCore,
+}
+
+impl<O: ActorObjective> DeterministicAgent<O> {
+    /// `config_json` is the whole configuration as checkpoints record it.
+    pub fn with_objective(
+        objective: O,
+        config: Td3Config,
+        config_json: String,
+        rng: &mut RunRng,
+    ) -> Result<Self> {
+        Ok(DeterministicAgent {
+            objective,
+            core: DeterministicCore::new(O::NAME, config, config_json, rng)?,
+        })
+    }
+
+    pub fn config(&self) -> &Td3Config {
+        self.core.config()
+    }
+
+    pub fn updates(&self) -> u64 {
+        self.core.updates()
+    }
+
+    /// The deterministic action for `[N, obs]` observations.
+    pub fn policy_action(&self, s: &Tensor) -> Result<Tensor> {
+        self.core.policy_action(s)
+    }
+}
+
+impl<O: ActorObjective> Algorithm for DeterministicAgent<O> {
+    fn name(&self) -> &'static str {
+        O::NAME
+    }
+
+    fn update(&mut self, batch: &Batch, rng: &mut RunRng) -> Result<Vec<Metric>> {
+        let bt = self.core.batch(batch)?;
+        // 1. critic on the smoothed clipped double-Q target
+        let (mut metrics, critic_skipped) = self.core.critic_step(&bt, rng)?;
+        let mut skipped = critic_skipped as u8;
+        // 2. delayed actor step on the objective, then both Polyak updates
+        if self.core.actor_due() {
+            let pi = self.core.actor_action(&bt.s)?;
+            let q = self.core.q1(&bt.s, &pi)?;
+            let (loss, extra) = self.objective.actor_loss(&bt, &pi, &q)?;
+            metrics.push(("train/actor_loss".to_string(), scalar(&loss)?));
+            metrics.extend(extra);
+            skipped += self.core.actor_step(&loss)? as u8;
+        }
+        metrics.push(("train/nonfinite_grads".to_string(), skipped as f64));
+        Ok(metrics)
+    }
+
+    fn act(
+        &mut self,
+        observations: &[f32],
+        actions: &mut [f32],
+        rng: &mut RunRng,
+        explore: bool,
+    ) -> Result<()> {
+        self.core.act(observations, actions, rng, explore)
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        self.core.save(dir)
+    }
+
+    fn load(&mut self, dir: &Path) -> Result<()> {
+        self.core.load(dir)
     }
 }
