@@ -19,7 +19,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use super::kit::{scalar, set_config_field, td_loss, TdInputs};
+use super::kit::{scalar, td_loss, TdInputs};
 use super::registry::AlgoConfig;
 use crate::algo::{act_with_noise, Algorithm, Metric};
 use crate::error::{ensure, invalid, Context, Result};
@@ -73,11 +73,6 @@ impl Default for FqlConfig {
 }
 
 impl FqlConfig {
-    /// Sets one `key=value` field (any field name above; lists as `256x3`).
-    pub fn set(&mut self, key: &str, value: &str) -> Result<()> {
-        set_config_field(self, key, value)
-    }
-
     pub fn validate(&self) -> Result<()> {
         ensure!(self.critics >= 1, "critics must be ≥ 1");
         ensure!(
@@ -304,9 +299,6 @@ impl Algorithm for Fql {
 
 impl AlgoConfig for FqlConfig {
     type Algo = Fql;
-    fn set(&mut self, key: &str, value: &str) -> Result<()> {
-        FqlConfig::set(self, key, value)
-    }
     fn validate(&self) -> Result<()> {
         FqlConfig::validate(self)
     }

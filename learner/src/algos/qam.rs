@@ -44,13 +44,6 @@ impl Default for QamConfig {
 }
 
 impl QamConfig {
-    /// Sets one field (every key of [`AmConfig`] and `inv_temp`); validation happens in
-    /// [`Self::validate`] and the constructor, so fields that constrain each other may be set in
-    /// any order.
-    pub fn set(&mut self, key: &str, value: &str) -> Result<()> {
-        set_config_field(self, key, value)
-    }
-
     /// The defaults with `assignments` applied, validated.
     pub fn from_assignments<I: IntoIterator<Item = S>, S: AsRef<str>>(
         assignments: I,
@@ -186,9 +179,6 @@ impl Algorithm for Qam {
 
 impl AlgoConfig for QamConfig {
     type Algo = Qam;
-    fn set(&mut self, key: &str, value: &str) -> Result<()> {
-        QamConfig::set(self, key, value)
-    }
     fn validate(&self) -> Result<()> {
         QamConfig::validate(self)
     }

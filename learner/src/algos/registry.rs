@@ -18,7 +18,7 @@ use crate::error::{invalid, Result};
 use crate::features::{Encoded, Observation};
 use crate::rng::{seeded, RunRng};
 
-use super::kit::config_from_json;
+use super::kit::{config_from_json, set_config_field};
 
 /// The setting every algorithm accepts: which observation features its networks see (`errors`,
 /// the default, or `raw`). Recorded beside the algorithm's configuration; a recorded configuration
@@ -29,7 +29,10 @@ pub const OBSERVATION_KEY: &str = "observation";
 pub trait AlgoConfig: Default + Serialize + DeserializeOwned + 'static {
     type Algo: Algorithm + 'static;
     /// Stores one setting; an unknown key or an unparsable value is an error naming the key.
-    fn set(&mut self, key: &str, value: &str) -> Result<()>;
+    /// By default the configuration's own field names, by reflection ([`set_config_field`]).
+    fn set(&mut self, key: &str, value: &str) -> Result<()> {
+        set_config_field(self, key, value)
+    }
     /// Checks the whole configuration (constraints between fields included).
     fn validate(&self) -> Result<()>;
     /// Builds the algorithm (initial weights from `rng`).

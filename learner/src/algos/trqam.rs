@@ -83,13 +83,6 @@ impl Default for TrqamConfig {
 }
 
 impl TrqamConfig {
-    /// Sets one field (every key of [`AmConfig`] and the trust-region keys; `lambda_mode=internal|fixed|external`); validation happens in
-    /// [`Self::validate`] and the constructor, so fields that constrain each other may be set in
-    /// any order.
-    pub fn set(&mut self, key: &str, value: &str) -> Result<()> {
-        set_config_field(self, key, value)
-    }
-
     /// The defaults with `assignments` applied, validated.
     pub fn from_assignments<I: IntoIterator<Item = S>, S: AsRef<str>>(
         assignments: I,
@@ -313,9 +306,6 @@ impl Algorithm for Trqam {
 
 impl AlgoConfig for TrqamConfig {
     type Algo = Trqam;
-    fn set(&mut self, key: &str, value: &str) -> Result<()> {
-        TrqamConfig::set(self, key, value)
-    }
     fn validate(&self) -> Result<()> {
         TrqamConfig::validate(self)
     }

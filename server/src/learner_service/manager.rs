@@ -45,8 +45,8 @@ use super::actors::RunPort;
 use super::error::ApiError;
 use super::spec::{self, RunSpec};
 use super::store::{RunRow, Status, Store, StoredEvent};
+use super::views::Notice;
 use super::views::{RunView, SimsView};
-use super::watch::Notice;
 use crate::remote_env::StatusHandle;
 
 /// Capacity of the broadcast channel of metric events and status changes.

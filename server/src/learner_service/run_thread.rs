@@ -35,7 +35,8 @@ use super::actors::ChannelHub;
 use super::manager::{lock, Manager};
 use super::spec;
 use super::store::{RunRow, Status, StoredEvent};
-use super::watch::{Notice, BACKLOG_PAGE};
+use super::views::Notice;
+use super::watch::BACKLOG_PAGE;
 use crate::remote_env::{RemoteEnv, StatusHandle};
 
 impl Manager {

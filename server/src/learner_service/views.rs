@@ -1,11 +1,14 @@
 //! A run as both APIs show it: the stored row ([`RunRow`]) with the live state the manager holds
 //! about it while it runs — its remote actors and, on sim servers, how each server stands.
-//! `grpc.rs` turns these into `gyro.learner.v1.Run`; `http.rs` serializes them as JSON.
+//! `grpc.rs` turns these into `gyro.learner.v1.Run`; `http.rs` serializes them as JSON. Also what
+//! the manager's broadcast channel carries to watchers ([`Notice`]).
+
+use std::sync::Arc;
 
 use serde::Serialize;
 
 use super::actors::ActorView;
-use super::store::RunRow;
+use super::store::{RunRow, StoredEvent};
 use crate::remote_env::{RemoteEnvStatus, SimState};
 
 /// A run as both APIs show it.
@@ -73,4 +76,11 @@ impl From<RemoteEnvStatus> for SimsView {
             rehomes: status.rehomes,
         }
     }
+}
+
+/// What the broadcast channel carries.
+#[derive(Clone, Debug)]
+pub(super) enum Notice {
+    Event(Arc<str>, StoredEvent),
+    Run(Box<RunView>),
 }

@@ -17,6 +17,7 @@ use tokio::sync::{broadcast, mpsc};
 use super::error::ApiError;
 use super::manager::Manager;
 use super::store::StoredEvent;
+use super::views::Notice;
 use super::views::RunView;
 
 /// Events read from the store per query (while a watcher catches up, or a run rewrites its
@@ -24,13 +25,6 @@ use super::views::RunView;
 pub(super) const BACKLOG_PAGE: usize = 2000;
 /// Items buffered for one watcher that does not read them yet.
 const WATCH_BUFFER: usize = 256;
-
-/// What the broadcast channel carries.
-#[derive(Clone, Debug)]
-pub(super) enum Notice {
-    Event(Arc<str>, StoredEvent),
-    Run(Box<RunView>),
-}
 
 /// What a watcher receives.
 #[derive(Clone, Debug)]

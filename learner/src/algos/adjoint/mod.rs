@@ -141,16 +141,8 @@ impl AmConfig {
             "rho must be ≥ 0, got {}",
             self.rho
         );
-        ensure!(
-            (0.0..=1.0).contains(&self.discount),
-            "discount must lie in [0, 1], got {}",
-            self.discount
-        );
-        ensure!(
-            (0.0..=1.0).contains(&self.tau),
-            "tau must lie in [0, 1], got {}",
-            self.tau
-        );
+        check_unit("discount", self.discount)?;
+        check_unit("tau", self.tau)?;
         AdamConfig::default().with_lr(self.lr).validate()?;
         ensure!(
             self.grad_clip.is_finite() && self.grad_clip >= 0.0,

@@ -168,3 +168,36 @@ pub fn to_json<T: Serialize>(config: &T, what: &str) -> Result<String> {
     serde_json::to_string(config)
         .map_err(|e| invalid(format!("serializing the {what} config: {e}")))
 }
+
+/// `name` lies in [0, 1] (a discount, a Polyak rate).
+pub fn check_unit(name: &str, value: f64) -> Result<()> {
+    ensure!(
+        (0.0..=1.0).contains(&value),
+        "{name} must lie in [0, 1], got {value}"
+    );
+    Ok(())
+}
+
+/// What every actor-critic configuration checks: the sizes, one hidden layer at least in the
+/// actor and the critics, γ and τ in [0, 1], and learning rates that are finite and positive.
+pub fn check_actor_critic(
+    (obs_dim, act_dim): (usize, usize),
+    (actor_hidden, critic_hidden): (&[usize], &[usize]),
+    (discount, tau): (f64, f64),
+    learning_rates: &[(&str, f64)],
+) -> Result<()> {
+    ensure!(
+        obs_dim >= 1 && act_dim >= 1,
+        "obs_dim and act_dim must be ≥ 1, got {obs_dim} and {act_dim}"
+    );
+    ensure!(
+        !actor_hidden.is_empty() && !critic_hidden.is_empty(),
+        "the actor and the critics need at least one hidden layer"
+    );
+    check_unit("discount", discount)?;
+    check_unit("tau", tau)?;
+    for (name, lr) in learning_rates {
+        ensure!(lr.is_finite() && *lr > 0.0, "{name} must be > 0, got {lr}");
+    }
+    Ok(())
+}

@@ -21,8 +21,9 @@ use crate::replay::Batch;
 use crate::rng::{normal, RunRng};
 
 use super::{
-    adam_step, batch_tensors, observation_tensor, parse_f64, parse_hidden, parse_usize, read_state,
-    scalar, td_target, write_actions, write_state, BatchTensors, TwinCritic,
+    adam_step, batch_tensors, check_actor_critic, observation_tensor, parse_f64, parse_hidden,
+    parse_usize, read_state, scalar, td_target, write_actions, write_state, BatchTensors,
+    TwinCritic,
 };
 
 /// TD3 hyperparameters.
@@ -167,27 +168,12 @@ impl Td3Config {
     }
 
     pub fn validate(&self) -> Result<()> {
-        ensure!(
-            self.obs_dim >= 1 && self.act_dim >= 1,
-            "obs_dim and act_dim must be ≥ 1"
-        );
-        ensure!(
-            !self.actor_hidden.is_empty() && !self.critic_hidden.is_empty(),
-            "the actor and the critics need at least one hidden layer"
-        );
-        ensure!(
-            (0.0..=1.0).contains(&self.discount),
-            "discount must lie in [0, 1], got {}",
-            self.discount
-        );
-        ensure!(
-            (0.0..=1.0).contains(&self.tau),
-            "tau must lie in [0, 1], got {}",
-            self.tau
-        );
-        for (name, v) in [("actor_lr", self.actor_lr), ("critic_lr", self.critic_lr)] {
-            ensure!(v.is_finite() && v > 0.0, "{name} must be > 0, got {v}");
-        }
+        check_actor_critic(
+            (self.obs_dim, self.act_dim),
+            (&self.actor_hidden, &self.critic_hidden),
+            (self.discount, self.tau),
+            &[("actor_lr", self.actor_lr), ("critic_lr", self.critic_lr)],
+        )?;
         for (name, v) in [
             ("action_noise", self.action_noise),
             ("target_noise", self.target_noise),

@@ -15,8 +15,9 @@ use crate::replay::Batch;
 use crate::rng::{normal, RunRng};
 
 use super::{
-    adam_step, batch_tensors, observation_tensor, parse_bool, parse_f64, parse_hidden, parse_usize,
-    scalar, write_actions, BatchTensors, PolicySample, TanhGaussian, TwinCritic,
+    adam_step, batch_tensors, check_actor_critic, observation_tensor, parse_bool, parse_f64,
+    parse_hidden, parse_usize, scalar, write_actions, BatchTensors, PolicySample, TanhGaussian,
+    TwinCritic,
 };
 use gyro_sim::{ACT_DIM, OBS_DIM};
 
@@ -128,33 +129,16 @@ impl SacConfig {
     }
 
     pub fn validate(&self) -> Result<()> {
-        ensure!(
-            self.obs_dim >= 1 && self.act_dim >= 1,
-            "obs_dim and act_dim must be ≥ 1, got {} and {}",
-            self.obs_dim,
-            self.act_dim
-        );
-        ensure!(
-            !self.actor_hidden.is_empty() && !self.critic_hidden.is_empty(),
-            "the actor and the critics need at least one hidden layer"
-        );
-        ensure!(
-            (0.0..=1.0).contains(&self.discount),
-            "discount must lie in [0, 1], got {}",
-            self.discount
-        );
-        ensure!(
-            (0.0..=1.0).contains(&self.tau),
-            "tau must lie in [0, 1], got {}",
-            self.tau
-        );
-        for (name, lr) in [
-            ("actor_lr", self.actor_lr),
-            ("critic_lr", self.critic_lr),
-            ("alpha_lr", self.alpha_lr),
-        ] {
-            ensure!(lr.is_finite() && lr > 0.0, "{name} must be > 0, got {lr}");
-        }
+        check_actor_critic(
+            (self.obs_dim, self.act_dim),
+            (&self.actor_hidden, &self.critic_hidden),
+            (self.discount, self.tau),
+            &[
+                ("actor_lr", self.actor_lr),
+                ("critic_lr", self.critic_lr),
+                ("alpha_lr", self.alpha_lr),
+            ],
+        )?;
         ensure!(
             self.init_alpha.is_finite() && self.init_alpha > 0.0,
             "init_alpha must be > 0, got {}",
