@@ -11,7 +11,7 @@
 //! | [`remote_env`] | `RemoteEnv`: the learner's environment over one or more sim servers (sharding, failover) | the sim service's gRPC |
 //! | [`commands`] | the other commands, one file each: `up`, `rollout`, `eval`, `dataset`, `train`, `compare`, `bench`, `health` | both services |
 //! | [`request_check`] | decoding and validating requests without a network, for the fuzz targets and `tests/request_fuzz.rs` | both services |
-//! | [`util`] | what several commands share: environment options, log setup, graceful shutdown | — |
+//! | [`util`] | what several commands share: environment options, log setup, allocator settings, graceful shutdown | — |
 //!
 //! Two links cross the table: the learner service builds algorithms and writes `run.json` with
 //! `commands::train` (its algorithm registry and run file), and `commands::up` is the learner

@@ -2,4 +2,5 @@
 
 pub mod envargs;
 pub mod logging;
+pub mod memory;
 pub mod shutdown;
