@@ -2,7 +2,6 @@
 //! parameterized by [`AmScales`].
 
 use std::collections::HashMap;
-use std::fs;
 use std::path::Path;
 
 use candle_core::backprop::GradStore;
@@ -11,7 +10,7 @@ use candle_core::{DType, Device, Tensor};
 use serde_json::Value;
 
 use crate::algo::Metric;
-use crate::error::{ensure, invalid, Context, LearnerError, Result};
+use crate::error::{ensure, invalid, Context, Result};
 use crate::flow::{bc_loss, bc_loss_sampled, clip_action, sample_actions, FlowPolicy};
 use crate::nn::Mlp;
 use crate::optim::{clip_grad_norm, grad_norm, polyak_update, Adam, AdamConfig};
@@ -517,10 +516,10 @@ impl AmCore {
         config_json: &str,
         mut state: serde_json::Map<String, Value>,
     ) -> Result<()> {
-        state.insert("algorithm".into(), Value::from(algorithm));
-        state.insert("config_json".into(), Value::from(config_json));
+        let mut file = StateFile::new(dir, algorithm, config_json);
+        file.fields.append(&mut state);
         if let Ok(readable) = serde_json::from_str::<Value>(config_json) {
-            state.insert("config".into(), readable);
+            file.fields.insert("config".into(), readable);
         }
         for (name, store) in self.stores() {
             store.save(&dir.join(format!("{name}.safetensors")), HashMap::new())?;
@@ -532,12 +531,11 @@ impl AmCore {
         ] {
             adam.save(&dir.join(format!("{name}.safetensors")))?;
         }
-        state.insert("updates".into(), Value::from(self.updates));
-        state.insert("bc_updates".into(), Value::from(self.bc_updates));
-        let path = dir.join("state.json");
-        let text = serde_json::to_string_pretty(&Value::Object(state))
-            .map_err(|e| invalid(format!("serializing the agent state: {e}")))?;
-        fs::write(&path, text).map_err(|source| LearnerError::Io { path, source })
+        file.fields
+            .insert("updates".into(), Value::from(self.updates));
+        file.fields
+            .insert("bc_updates".into(), Value::from(self.bc_updates));
+        file.write()
     }
 
     /// Restores what [`AmCore::save`] wrote and returns the caller's f64 scalars named `scalars`
@@ -552,43 +550,11 @@ impl AmCore {
         config_json: &str,
         scalars: &[&str],
     ) -> Result<Vec<f64>> {
-        let path = dir.join("state.json");
-        let text = fs::read_to_string(&path).map_err(|source| LearnerError::Io {
-            path: path.clone(),
-            source,
-        })?;
-        let bad = |m: String| LearnerError::BadFile {
-            path: path.clone(),
-            message: m,
-        };
-        let state: Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
-        let state = state
-            .as_object()
-            .cloned()
-            .ok_or_else(|| bad("not a JSON object".into()))?;
-        let name = state.get("algorithm").and_then(Value::as_str).unwrap_or("");
-        if name != algorithm {
-            return Err(bad(format!("checkpoint of `{name}`, not `{algorithm}`")));
-        }
-        let saved = state
-            .get("config_json")
-            .and_then(Value::as_str)
-            .unwrap_or("");
-        if saved != config_json {
-            return Err(bad(format!(
-                "checkpoint configuration {saved} differs from this agent's {config_json}"
-            )));
-        }
-        let count = |key: &str| {
-            state
-                .get(key)
-                .and_then(Value::as_u64)
-                .ok_or_else(|| bad(format!("`{key}` is missing or not a count")))
-        };
-        let (updates, bc_updates) = (count("updates")?, count("bc_updates")?);
+        let file = StateFile::read(dir, algorithm, config_json)?;
+        let (updates, bc_updates) = (file.count("updates")?, file.count("bc_updates")?);
         let values = scalars
             .iter()
-            .map(|k| f64_from_json(&state, k).map_err(|e| bad(e.to_string())))
+            .map(|k| file.scalar(k))
             .collect::<Result<Vec<f64>>>()?;
         for (name, store) in self.stores() {
             store.load(&dir.join(format!("{name}.safetensors")))?;

@@ -21,9 +21,8 @@ use crate::replay::Batch;
 use crate::rng::{normal, RunRng};
 
 use super::{
-    adam_step, batch_tensors, check_actor_critic, observation_tensor, parse_f64, parse_hidden,
-    parse_usize, read_state, scalar, td_target, write_actions, write_state, BatchTensors,
-    TwinCritic,
+    act_rows, adam_step, batch_tensors, check_actor_critic, parse_f64, parse_hidden, parse_usize,
+    read_state, scalar, td_target, write_state, BatchTensors, TwinCritic,
 };
 
 /// TD3 hyperparameters.
@@ -371,26 +370,23 @@ impl DeterministicCore {
         explore: bool,
     ) -> Result<()> {
         let c = &self.config;
-        let s = observation_tensor(
+        act_rows(
             observations,
             actions,
-            c.obs_dim,
-            c.act_dim,
+            (c.obs_dim, c.act_dim),
             DType::F32,
-            &Device::Cpu,
-        )?;
-        if s.dim(0).ctx("rows")? == 0 {
-            return Ok(());
-        }
-        let mut a = self.policy_action(&s)?;
-        if explore {
-            let xi = normal(rng, a.shape(), a.dtype(), a.device())?;
-            a = (xi * c.action_noise)
-                .and_then(|n| n + a)
-                .and_then(|a| a.clamp(-1.0, 1.0))
-                .ctx("exploration noise")?;
-        }
-        write_actions(&a, actions)
+            |s| {
+                let a = self.policy_action(s)?;
+                if !explore {
+                    return Ok(a);
+                }
+                let xi = normal(rng, a.shape(), a.dtype(), a.device())?;
+                (xi * c.action_noise)
+                    .and_then(|n| n + a)
+                    .and_then(|a| a.clamp(-1.0, 1.0))
+                    .ctx("exploration noise")
+            },
+        )
     }
 
     fn stores(&self) -> [(String, &ParamStore); 4] {

@@ -15,9 +15,8 @@ use crate::replay::Batch;
 use crate::rng::{normal, RunRng};
 
 use super::{
-    adam_step, batch_tensors, check_actor_critic, observation_tensor, parse_bool, parse_f64,
-    parse_hidden, parse_usize, scalar, write_actions, BatchTensors, PolicySample, TanhGaussian,
-    TwinCritic,
+    act_rows, adam_step, batch_tensors, check_actor_critic, parse_bool, parse_f64, parse_hidden,
+    parse_usize, scalar, BatchTensors, PolicySample, TanhGaussian, TwinCritic,
 };
 use gyro_sim::{ACT_DIM, OBS_DIM};
 
@@ -349,23 +348,19 @@ impl SoftCore {
         explore: bool,
     ) -> Result<()> {
         let c = &self.config;
-        let s = observation_tensor(
+        act_rows(
             observations,
             actions,
-            c.obs_dim,
-            c.act_dim,
+            (c.obs_dim, c.act_dim),
             self.dtype(),
-            &Device::Cpu,
-        )?;
-        if s.dim(0).ctx("rows")? == 0 {
-            return Ok(());
-        }
-        let a = if explore {
-            self.sample_detached(&s, rng)?.a
-        } else {
-            self.policy.mean_action(&self.policy.mlp().detached(), &s)?
-        };
-        write_actions(&a, actions)
+            |s| {
+                if explore {
+                    Ok(self.sample_detached(s, rng)?.a)
+                } else {
+                    self.policy.mean_action(&self.policy.mlp().detached(), s)
+                }
+            },
+        )
     }
 
     fn files(&self, prefix: &str) -> [(String, &ParamStore, Option<&Adam>); 4] {

@@ -132,3 +132,20 @@ pub fn adam_step(
         Ok(true)
     }
 }
+
+/// One acting step on N observations (N × obs_dim, row-major): checks them against the N × act_dim
+/// action slots, runs `policy` on the `[N, obs_dim]` tensor in `dtype` (not at all for N = 0)
+/// and writes its `[N, act_dim]` actions.
+pub fn act_rows(
+    observations: &[f32],
+    actions: &mut [f32],
+    (obs_dim, act_dim): (usize, usize),
+    dtype: DType,
+    policy: impl FnOnce(&Tensor) -> Result<Tensor>,
+) -> Result<()> {
+    let s = observation_tensor(observations, actions, obs_dim, act_dim, dtype, &Device::Cpu)?;
+    if s.dim(0).ctx("rows")? == 0 {
+        return Ok(());
+    }
+    write_actions(&policy(&s)?, actions)
+}
