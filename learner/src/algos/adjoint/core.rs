@@ -204,21 +204,7 @@ impl AmCore {
     }
 
     fn check_batch(&self, batch: &Batch) -> Result<()> {
-        let b = batch.len();
-        let (o, a) = (self.config.obs_dim, self.config.act_dim);
-        ensure!(b >= 1, "an update needs a non-empty batch");
-        ensure!(
-            batch.observations.dims() == [b, o]
-                && batch.next_observations.dims() == [b, o]
-                && batch.actions.dims() == [b, a]
-                && batch.terminals.dims() == [b],
-            "batch shapes: observations {:?}, next {:?}, actions {:?}, terminals {:?}, expected [{b}, {o}], [{b}, {a}], [{b}]",
-            batch.observations.dims(),
-            batch.next_observations.dims(),
-            batch.actions.dims(),
-            batch.terminals.dims()
-        );
-        Ok(())
+        check_batch_shapes(batch, self.config.obs_dim, self.config.act_dim)
     }
 
     /// Actions of v_θ's ODE sampler for N observations (row-major N × obs → N × d): x₀ ~ N(0, I)

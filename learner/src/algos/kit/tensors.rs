@@ -28,13 +28,8 @@ pub struct BatchTensors {
     pub s2: Tensor,
 }
 
-pub fn batch_tensors(
-    batch: &Batch,
-    obs_dim: usize,
-    act_dim: usize,
-    dtype: DType,
-    device: &Device,
-) -> Result<BatchTensors> {
+/// Checks that a minibatch is non-empty and shaped [B, obs_dim] / [B, act_dim] / [B].
+pub fn check_batch_shapes(batch: &Batch, obs_dim: usize, act_dim: usize) -> Result<()> {
     let b = batch.len();
     ensure!(b >= 1, "an update needs a non-empty batch");
     ensure!(
@@ -48,6 +43,17 @@ pub fn batch_tensors(
         batch.actions.dims(),
         batch.terminals.dims()
     );
+    Ok(())
+}
+
+pub fn batch_tensors(
+    batch: &Batch,
+    obs_dim: usize,
+    act_dim: usize,
+    dtype: DType,
+    device: &Device,
+) -> Result<BatchTensors> {
+    check_batch_shapes(batch, obs_dim, act_dim)?;
     let t = |x: &Tensor, what: &str| {
         x.to_dtype(dtype)
             .and_then(|x| x.to_device(device))
