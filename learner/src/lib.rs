@@ -23,6 +23,7 @@
 //! | [`datagen`] | the named offline datasets (`fl-expert`, `fl-noisy`, `random`, `mixed`) and their generator |
 //! | [`flow`] | [`FlowPolicy`]: velocity field, Euler ODE sampler, flow-matching loss L_BC |
 //! | [`run`] | the orchestration: run spec → validated plan → trained run directory with reports and plots |
+//! | [`compare`] | the comparison of runs (per method mean ± std, the report's columns, curves, KL tracking): one library for the CLI, the service and the dashboard |
 //! | [`plot`] | SVG plots: step responses, learning curves, comparison curves |
 //! | [`tensorboard`] | TensorBoard event files (TFRecord framing, scalar summaries) and their sink |
 //!
@@ -33,6 +34,7 @@
 pub mod actors;
 pub mod algo;
 pub mod algos;
+pub mod compare;
 pub mod datagen;
 pub mod dataset;
 pub mod env;

@@ -131,6 +131,7 @@ pub fn learning_curve(path: &std::path::Path, points: &[(f64, f64)], title: &str
         .configure_mesh()
         .x_desc("updates")
         .y_desc("success rate")
+        .x_label_formatter(&|x| si(*x))
         .draw()
         .map_err(err)?;
     chart
@@ -169,7 +170,12 @@ pub fn curves(
         .y_label_area_size(50)
         .build_cartesian_2d(0.0..x_end, y_range)
         .map_err(err)?;
-    chart.configure_mesh().x_desc(x_desc).draw().map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .x_label_formatter(&|x| si(*x))
+        .draw()
+        .map_err(err)?;
     for (i, (label, points)) in series.iter().enumerate() {
         let color = Palette99::pick(i).to_rgba();
         chart
@@ -191,4 +197,105 @@ pub fn curves(
         .map_err(err)?;
     root.present().map_err(|e| invalid(format!("plot: {e}")))?;
     Ok(())
+}
+
+/// Mean ± std bands of several methods on one chart: the mean as a line, mean ± std shaded.
+pub fn bands(
+    path: &std::path::Path,
+    bands: &[crate::compare::Band],
+    title: &str,
+    x_desc: &str,
+    y_range: std::ops::Range<f64>,
+) -> Result<()> {
+    let root = SVGBackend::new(path, (900, 500)).into_drawing_area();
+    root.fill(&WHITE)
+        .map_err(|e| invalid(format!("plot: {e}")))?;
+    let x_end = bands
+        .iter()
+        .flat_map(|b| b.points.iter().map(|p| p.x))
+        .fold(1.0, f64::max);
+    let err = |e: DrawingAreaErrorKind<_>| invalid(format!("plot: {e}"));
+    let (lo, hi) = (y_range.start, y_range.end);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 20))
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0.0..x_end, y_range)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .x_label_formatter(&|x| si(*x))
+        .draw()
+        .map_err(err)?;
+    for (i, band) in bands.iter().enumerate() {
+        let color = Palette99::pick(i).to_rgba();
+        if band.points.len() > 1 {
+            let upper = band.points.iter().map(|p| (p.x, (p.mean + p.std).min(hi)));
+            let lower = band
+                .points
+                .iter()
+                .rev()
+                .map(|p| (p.x, (p.mean - p.std).max(lo)));
+            chart
+                .draw_series(std::iter::once(Polygon::new(
+                    upper.chain(lower).collect::<Vec<_>>(),
+                    color.mix(0.18).filled(),
+                )))
+                .map_err(err)?;
+        }
+        chart
+            .draw_series(LineSeries::new(
+                band.points.iter().map(|p| (p.x, p.mean)),
+                color.stroke_width(2),
+            ))
+            .map_err(err)?
+            .label(band.label.as_str())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)?;
+    root.present().map_err(|e| invalid(format!("plot: {e}")))?;
+    Ok(())
+}
+
+/// A count as people read it on an axis: 950, 10k, 1.2M.
+pub fn si(x: f64) -> String {
+    let a = x.abs();
+    let (v, unit) = if a >= 1e9 {
+        (x / 1e9, "G")
+    } else if a >= 1e6 {
+        (x / 1e6, "M")
+    } else if a >= 1e3 {
+        (x / 1e3, "k")
+    } else {
+        (x, "")
+    };
+    let text = format!("{v:.1}");
+    let text = text.strip_suffix(".0").unwrap_or(&text);
+    format!("{text}{unit}")
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn axis_counts_read_like_people_write_them() {
+        for (x, s) in [
+            (0.0, "0"),
+            (950.0, "950"),
+            (10_000.0, "10k"),
+            (1_200_000.0, "1.2M"),
+            (12_500.0, "12.5k"),
+            (2.5, "2.5"),
+        ] {
+            assert_eq!(super::si(x), s);
+        }
+    }
 }

@@ -12,6 +12,7 @@
 //! | `env` | the dataset's environment, or the nominal model without one; the given fields override it |
 //! | loop settings a preset implies | [`crate::algos::registry::AlgoConfig::loop_defaults`] (TD3's report preset: batch 150, warm-up 20 000 transitions), unless set |
 //! | `dataset_episodes` | the preset's 1 000 episodes |
+//! | `dataset_seed` | the run's seed |
 //! | `actors` | `local` |
 //!
 //! Nothing is built here: the algorithm's settings are checked by configuring it (no networks),
@@ -34,6 +35,9 @@ use crate::train::TrainConfig;
 pub const DEFAULT_OFFLINE_STEPS: u64 = 10_000;
 /// The setting that sizes a preset dataset (episodes of 110 steps).
 pub const DATASET_EPISODES: &str = "dataset_episodes";
+/// The setting that seeds a preset dataset's generation (default: the run's seed). One value for
+/// every seed of a comparison gives all of them the same data, as `gyro-server dataset --seed`.
+pub const DATASET_SEED: &str = "dataset_seed";
 /// The setting that picks the online phase's experience: `local` (default) or `remote` (remote
 /// actors push it; see [`crate::actors`]).
 pub const ACTORS: &str = "actors";
@@ -212,6 +216,7 @@ pub fn plan(
     let mut algo_settings = vec![];
     let mut loop_given = vec![];
     let mut episodes = None;
+    let mut dataset_seed = None;
     for (k, v) in &spec.settings {
         let (k, v) = (k.trim(), v.trim());
         if k.is_empty() {
@@ -222,6 +227,11 @@ pub fn plan(
                 .parse()
                 .map_err(|_| format!("{k}: `{v}` is not a count"))?;
             episodes = Some(n);
+        } else if k == DATASET_SEED {
+            let n: u64 = v
+                .parse()
+                .map_err(|_| format!("{k}: `{v}` is not a seed (a non-negative integer)"))?;
+            dataset_seed = Some(n);
         } else if k == ACTORS {
             train.actors = ActorMode::parse(v).map_err(|e| e.to_string())?;
         } else if set_loop_key(&mut train, k, v)? {
@@ -249,7 +259,7 @@ pub fn plan(
         None => DataChoice::None,
         Some(name) if datagen::PRESETS.contains(&name) => {
             let mut preset = datagen::preset(name).map_err(|e| e.to_string())?;
-            preset.seed = seed;
+            preset.seed = dataset_seed.unwrap_or(seed);
             if let Some(n) = episodes {
                 preset.episodes = n;
             }
@@ -258,10 +268,15 @@ pub fn plan(
         }
         Some(name) => DataChoice::File(resolve_file(name)?),
     };
-    if episodes.is_some() && !matches!(data, DataChoice::Preset(_)) {
-        return Err(format!(
-            "{DATASET_EPISODES} applies to preset datasets only"
-        ));
+    if !matches!(data, DataChoice::Preset(_)) {
+        for (given, key) in [
+            (episodes.is_some(), DATASET_EPISODES),
+            (dataset_seed.is_some(), DATASET_SEED),
+        ] {
+            if given {
+                return Err(format!("{key} applies to preset datasets only"));
+            }
+        }
     }
     if online_steps > 0 && train.num_envs > MAX_NUM_ENVS {
         return Err(format!("num_envs must be at most {MAX_NUM_ENVS}"));
