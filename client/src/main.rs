@@ -1,12 +1,14 @@
 //! `gyroctl`: the thin client of the gyro services. It links the protocol crate only (never the
 //! simulator or the learner) and talks gRPC to `gyro-server learner` (or `gyro-server up`).
 //!
-//! Exit status: 0 on success (for `runs watch`: the run finished), 1 when the server refused the
+//! Exit status: 0 on success (for `runs watch`: the run finished; `sweeps start --watch`: every
+//! run finished), 1 when the server refused the
 //! call (the gRPC code and message are printed) or the watched run failed or was stopped, 2 for
 //! usage errors and when the server cannot be reached.
 
 mod actor;
 mod sim_bench;
+mod sweeps;
 
 use std::collections::HashMap;
 use std::io::Write;
@@ -61,6 +63,9 @@ enum Command {
     /// Training runs on the learner.
     #[command(subcommand)]
     Runs(RunsCommand),
+    /// Sweeps: many runs of one experiment from a sweep file, compared as they train.
+    #[command(subcommand)]
+    Sweeps(sweeps::SweepsCommand),
     /// Simulator servers (`gyro-server sim`).
     #[command(subcommand)]
     Sim(SimCommand),
@@ -260,6 +265,9 @@ fn run_json(r: &pb::Run) -> Value {
         "resumes": r.resumes,
         "stop_requested": r.stop_requested,
         "final_success_rate": r.final_success_rate.map(number),
+        "sweep": if r.sweep_id.is_empty() { Value::Null } else { json!({"id": r.sweep_id, "index": r.sweep_index}) },
+        "external": r.external,
+        "worker": if r.worker.is_empty() { Value::Null } else { Value::String(r.worker.clone()) },
     });
     if let Some(a) = &r.actors {
         v["actors"] = json!({
@@ -526,6 +534,10 @@ async fn execute(cli: &Cli) -> Result<(), Failure> {
         Command::Actor(args) => {
             let mut client = Client::connect(&cli.learner, cli.token.as_deref()).await?;
             return actor::run(&mut client, &cli.sim, args, json).await;
+        }
+        Command::Sweeps(cmd) => {
+            let mut client = Client::connect(&cli.learner, cli.token.as_deref()).await?;
+            return sweeps::run(&mut client, cmd, json).await;
         }
     };
     if let RunsCommand::Watch(w) = cmd {

@@ -10,16 +10,18 @@
 //! | [`learner_service`] | the learner service: run manager and threads, SQLite store, gRPC `gyro.learner.v1.Learner`, HTTP API + SSE + `/metrics` + dashboard; `gyro-server learner` | `gyro-learner`, [`remote_env`] |
 //! | [`remote_env`] | `RemoteEnv`: the learner's environment over one or more sim servers (sharding, failover) | the sim service's gRPC |
 //! | [`commands`] | the other commands, one file each: `up`, `rollout`, `eval`, `dataset`, `train`, `compare`, `bench`, `health` | both services |
+//! | [`sweep_worker`] | a worker of an external sweep: claims a run from the learner, reports its events and its final report | the learner service's gRPC |
 //! | [`request_check`] | decoding and validating requests without a network, for the fuzz targets and `tests/request_fuzz.rs` | both services |
 //! | [`util`] | what several commands share: environment options, log setup, allocator settings, graceful shutdown | — |
 //!
-//! Two links cross the table: the learner service builds algorithms and writes `run.json` with
-//! `commands::train` (its algorithm registry and run file), and `commands::up` is the learner
-//! service plus a default run.
+//! Runs are planned and trained by one orchestration in the learner crate (`gyro_learner::run`),
+//! which `commands::train`, the learner service's run threads and sweep workers all call;
+//! `commands::up` is the learner service plus a default run.
 
 pub mod commands;
 pub mod learner_service;
 pub mod remote_env;
 pub mod request_check;
 pub mod sim_service;
+pub mod sweep_worker;
 pub mod util;

@@ -3,7 +3,7 @@
 use clap::{Parser, Subcommand};
 // The commands live in the library (src/lib.rs), which the fuzz targets and tests link too.
 use gyro_server::commands::{
-    algorithms, bench, compare, dataset, eval, health, rollout, train, up,
+    algorithms, bench, compare, dataset, eval, health, rollout, sweep, train, up,
 };
 use gyro_server::util::logging::{self, LogFormat};
 use gyro_server::{learner_service, sim_service};
@@ -46,7 +46,9 @@ enum Command {
     /// (JSON API, Server-Sent Events, Prometheus /metrics, dashboard), with a SQLite run store.
     Learner(learner_service::LearnerArgs),
     /// Train a controller (offline on a dataset, then online in the simulator) into a run directory.
-    Train(train::TrainArgs),
+    Train(Box<train::TrainArgs>),
+    /// Train a sweep file's runs on this machine (no server), then compare them.
+    Sweep(sweep::SweepArgs),
     /// List the algorithms of this build, or one algorithm's settings with their defaults.
     Algorithms(algorithms::AlgorithmsArgs),
     /// Compare finished run directories: a table beside the report's TD3 and FL columns, learning
@@ -80,7 +82,8 @@ fn main() -> std::process::ExitCode {
         Command::Sim(args) => sim_service::run(args),
         Command::Learner(args) => learner_service::run(args),
         Command::Dataset(args) => dataset::run(args),
-        Command::Train(args) => train::run(args),
+        Command::Train(args) => train::run(*args),
+        Command::Sweep(args) => sweep::run(args),
         Command::Algorithms(args) => algorithms::run(args),
         Command::Compare(args) => compare::run(args),
         Command::Health(args) => return health::run(args),

@@ -10,6 +10,7 @@
 //! | `eval` | [`eval`] | the evaluation protocol for a controller or a trained run directory |
 //! | `dataset` | [`dataset`] | an offline dataset (presets fl-expert, fl-noisy, random, mixed) as safetensors |
 //! | `train` | [`train`] | one training run into a run directory, from a run spec (the learner service's orchestration) |
+//! | `sweep` | [`sweep`] | a whole sweep file on this machine (no server): its runs, then their comparison |
 //! | `compare` | [`compare`] | finished run directories beside the report's TD3 and FL columns, curves and plots |
 //! | `bench sim`, `bench learner`, `bench http` | [`bench`] (`bench/http.rs` for `http`) | throughput: environment steps, updates, and a learner's HTTP API under load |
 //! | `health` | [`health`] | probe a server's gRPC health and/or `/healthz` (the container images' health check) |
@@ -21,5 +22,6 @@ pub mod dataset;
 pub mod eval;
 pub mod health;
 pub mod rollout;
+pub mod sweep;
 pub mod train;
 pub mod up;

@@ -9,16 +9,24 @@
 //! `DIR/events.out.tfevents.<time>.<host>` (one new file per invocation; a resumed run's file
 //! starts with a SessionLog START at the checkpoint's step, so TensorBoard drops what the earlier
 //! files measured after it). An existing run there is resumed from its latest checkpoint.
+//!
+//! `--sweep FILE --index I` trains run I of a sweep file; with `--learner URL --sweep-id ID` it
+//! is a worker of that external sweep and reports the run to the learner service as it trains
+//! ([`crate::sweep_worker`]).
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
 use clap::Args;
 use gyro_learner::algos::registry;
-use gyro_learner::run::{self, RunDir, RunHooks, RunSpec};
+use gyro_learner::run::{self, RunDir, RunHooks, RunSpec, SweepSpec};
 use gyro_learner::tensorboard::TensorBoardSink;
-use gyro_learner::train::{JsonlSink, TeeSink};
+use gyro_learner::train::{JsonlSink, MetricSink, TeeSink};
+use gyro_learner::LearnerError;
+use gyro_sim::EvalReport;
 use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::sweep_worker::{OptionalSink, Reporter};
 
 #[derive(Args, Debug)]
 #[command(after_help = algorithms_help())]
@@ -49,8 +57,33 @@ pub struct TrainArgs {
     #[arg(long)]
     pub seed: Option<u64>,
     /// Run directory (created; an existing run there is resumed from its latest checkpoint).
-    #[arg(long, default_value = "runs/train")]
-    pub out: PathBuf,
+    /// Default: runs/train, or runs/SWEEP/INDEX with --sweep.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Train one run of a sweep file (gyro_learner::run::sweep): run --index of it, its spec
+    /// exactly as the sweep expands it (no other spec flags).
+    #[arg(long, value_name = "FILE", conflicts_with_all = [
+        "spec", "algo", "dataset", "pretrain_steps", "offline_steps", "online_steps", "seed",
+        "settings", "randomization", "env",
+    ])]
+    pub sweep: Option<PathBuf>,
+    /// With --sweep: which run (from 0). Kubernetes Indexed Jobs set JOB_COMPLETION_INDEX.
+    #[arg(long, env = "JOB_COMPLETION_INDEX")]
+    pub index: Option<u32>,
+    /// With --sweep: report the run to this learner service (gRPC URL) as run --index of its
+    /// external sweep --sweep-id, which must have been started from the same file.
+    #[arg(long, value_name = "URL", env = "GYRO_LEARNER_URL")]
+    pub learner: Option<String>,
+    /// With --learner: the sweep's id on the learner (`sweep-N`, printed by `gyroctl sweeps
+    /// start`).
+    #[arg(long, value_name = "ID", env = "GYRO_SWEEP_ID")]
+    pub sweep_id: Option<String>,
+    /// With --learner: the learner's bearer token.
+    #[arg(long, env = "GYRO_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// With --learner: this worker's name on the run (default: the host name).
+    #[arg(long, env = "GYRO_WORKER")]
+    pub worker: Option<String>,
     /// Settings as key=value: loop keys (batch_size, num_envs, warmup_steps, updates_per_step,
     /// replay_capacity, eval_every, eval_trials, final_eval_trials, checkpoint_every, log_every,
     /// pretrain_steps), `dataset_episodes`, `observation` (errors, the default: the tracking
@@ -145,8 +178,83 @@ pub fn spec_of(args: &TrainArgs) -> anyhow::Result<RunSpec> {
     Ok(spec)
 }
 
+/// A progress bar of one run's updates.
+pub fn progress_bar(prefix: &str) -> ProgressBar {
+    let bar = ProgressBar::new(0);
+    bar.set_style(
+        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} updates ({eta}) {msg}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_prefix(prefix.to_string());
+    bar
+}
+
+/// Where a run's online phase steps: in process (no URLs) or on these simulator servers.
+pub struct SimServers {
+    urls: Vec<String>,
+    options: crate::remote_env::RemoteEnvOptions,
+}
+
+impl SimServers {
+    pub fn new(urls: &[String], max_wait_s: f64) -> anyhow::Result<SimServers> {
+        Ok(SimServers {
+            urls: urls.to_vec(),
+            options: crate::remote_env::RemoteEnvOptions {
+                max_wait: std::time::Duration::try_from_secs_f64(max_wait_s)
+                    .context("--sim-max-wait must be a non-negative number of seconds")?,
+                ..Default::default()
+            },
+        })
+    }
+}
+
+/// Trains `plan` into `run_dir` (resuming from its latest checkpoint): events go to its
+/// `metrics.jsonl`, a new TensorBoard file and `extra`; progress shows on `bar`.
+pub fn train_into(
+    plan: &run::Plan,
+    run_dir: &RunDir,
+    sims: &SimServers,
+    extra: &mut dyn MetricSink,
+    bar: &ProgressBar,
+) -> gyro_learner::Result<EvalReport> {
+    let mut jsonl = JsonlSink::create(&run_dir.metrics_path())?;
+    let mut tensorboard = TensorBoardSink::create(&run_dir.dir, run_dir.resume_step)?;
+    bar.set_length(plan.total_steps());
+    let progress_bar = bar.clone();
+    let mut progress = move |done: u64, _total: u64| {
+        progress_bar.set_position(done);
+        true
+    };
+    let env = |config: &gyro_sim::EnvConfig, n: usize, seed: u64| {
+        if sims.urls.is_empty() {
+            return run::local_env(config, n, seed);
+        }
+        let remote = crate::remote_env::RemoteEnv::connect_with(
+            &sims.urls,
+            config.clone(),
+            n,
+            seed,
+            sims.options.clone(),
+        )
+        .map_err(|e| LearnerError::Invalid(format!("{e:#}")))?;
+        Ok(Box::new(remote) as Box<dyn gyro_learner::env::EnvSource>)
+    };
+    run::execute(
+        plan,
+        run_dir,
+        RunHooks {
+            sink: &mut TeeSink(TeeSink(&mut jsonl, &mut tensorboard), extra),
+            progress: &mut progress,
+            actors: None,
+            env: &env,
+            title_prefix: String::new(),
+        },
+    )
+}
+
 /// Dataset names that are not presets are files here.
-fn dataset_path(name: &str) -> Result<PathBuf, String> {
+pub fn dataset_path(name: &str) -> Result<PathBuf, String> {
     let path = Path::new(name);
     if path.is_file() {
         Ok(path.to_path_buf())
@@ -158,65 +266,109 @@ fn dataset_path(name: &str) -> Result<PathBuf, String> {
     }
 }
 
-pub fn run(args: TrainArgs) -> anyhow::Result<()> {
-    let spec = spec_of(&args)?;
-    let plan = run::plan(&spec, &dataset_path).map_err(anyhow::Error::msg)?;
-    let run_dir =
-        RunDir::open(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
-    run_dir.keep_metrics_through_resume()?;
-    let mut jsonl = JsonlSink::create(&run_dir.metrics_path())?;
-    let mut tensorboard = TensorBoardSink::create(&args.out, run_dir.resume_step)?;
-    let bar = ProgressBar::new(plan.total_steps());
-    bar.set_style(
-        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} updates ({eta}) {msg}")
-            .expect("valid template")
-            .progress_chars("=> "),
-    );
-    bar.set_prefix(plan.algo.name);
-    let progress_bar = bar.clone();
-    let mut progress = move |done: u64, _total: u64| {
-        progress_bar.set_position(done);
-        true
-    };
-    let remote = crate::remote_env::RemoteEnvOptions {
-        max_wait: std::time::Duration::try_from_secs_f64(args.sim_max_wait)
-            .context("--sim-max-wait must be a non-negative number of seconds")?,
-        ..Default::default()
-    };
-    let env = |config: &gyro_sim::EnvConfig, n: usize, seed: u64| {
-        if args.sim.is_empty() {
-            return run::local_env(config, n, seed);
-        }
-        let remote = crate::remote_env::RemoteEnv::connect_with(
-            &args.sim,
-            config.clone(),
-            n,
-            seed,
-            remote.clone(),
+/// Run `--index` of the sweep file `path`, and its default run directory.
+pub fn sweep_run(path: &Path, index: Option<u32>) -> anyhow::Result<(RunSpec, PathBuf)> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read the sweep file {}", path.display()))?;
+    let sweep = SweepSpec::parse(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let runs = sweep
+        .expand()
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let index = index.context("--sweep needs --index I (or JOB_COMPLETION_INDEX)")?;
+    let run = runs.get(index as usize).with_context(|| {
+        format!(
+            "--index {index} is outside the sweep `{}` ({} runs, indices 0–{})",
+            sweep.name,
+            runs.len(),
+            runs.len() - 1
         )
-        .map_err(|e| gyro_learner::LearnerError::Invalid(format!("{e:#}")))?;
-        Ok(Box::new(remote) as Box<dyn gyro_learner::env::EnvSource>)
+    })?;
+    let dir = PathBuf::from("runs")
+        .join(&sweep.name)
+        .join(index.to_string());
+    Ok((run.spec.clone(), dir))
+}
+
+fn host_name() -> String {
+    std::env::var("HOSTNAME")
+        .ok()
+        .or_else(|| std::fs::read_to_string("/etc/hostname").ok())
+        .map(|h| h.trim().to_string())
+        .filter(|h| !h.is_empty())
+        .unwrap_or_else(|| "worker".into())
+}
+
+pub fn run(args: TrainArgs) -> anyhow::Result<()> {
+    let (spec, default_out) = match &args.sweep {
+        Some(path) => sweep_run(path, args.index)?,
+        None => {
+            if args.learner.is_some() || args.sweep_id.is_some() {
+                bail!("--learner and --sweep-id report one run of a sweep: give --sweep FILE");
+            }
+            (spec_of(&args)?, PathBuf::from("runs/train"))
+        }
     };
-    let report = run::execute(
+    let out = args.out.clone().unwrap_or(default_out);
+    let plan = run::plan(&spec, &dataset_path).map_err(anyhow::Error::msg)?;
+    let run_dir = RunDir::open(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    run_dir.keep_metrics_through_resume()?;
+    let mut reporter = match (&args.learner, &args.sweep_id) {
+        (Some(url), Some(sweep_id)) => Some(Reporter::claim(
+            url,
+            args.token.as_deref(),
+            sweep_id,
+            args.index.unwrap_or(0),
+            &plan.spec,
+            &args.worker.clone().unwrap_or_else(host_name),
+            run_dir.resume_step,
+        )?),
+        (None, None) => None,
+        _ => bail!("--learner and --sweep-id go together"),
+    };
+    if let Some(r) = &reporter {
+        eprintln!(
+            "reporting as {} of {} to {}",
+            r.run_id,
+            args.sweep_id.as_deref().unwrap_or_default(),
+            args.learner.as_deref().unwrap_or_default()
+        );
+    }
+    let bar = progress_bar(plan.algo.name);
+    let sims = SimServers::new(&args.sim, args.sim_max_wait)?;
+    let result = train_into(
         &plan,
         &run_dir,
-        RunHooks {
-            sink: &mut TeeSink(&mut jsonl, &mut tensorboard),
-            progress: &mut progress,
-            actors: None,
-            env: &env,
-            title_prefix: String::new(),
-        },
-    )?;
+        &sims,
+        &mut OptionalSink(reporter.as_mut()),
+        &bar,
+    );
     bar.finish_and_clear();
+    let report = match (result, reporter.as_mut()) {
+        (Ok(report), Some(r)) => {
+            r.finish(Ok(&report))?;
+            report
+        }
+        (Ok(report), None) => report,
+        (Err(LearnerError::Cancelled), Some(r)) => {
+            bail!("{} was stopped on the learner", r.run_id)
+        }
+        (Err(e), Some(r)) => {
+            let message = e.to_string();
+            if let Err(report_error) = r.finish(Err(message.clone())) {
+                eprintln!("{report_error:#}");
+            }
+            return Err(e.into());
+        }
+        (Err(e), None) => return Err(e.into()),
+    };
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
         print!(
             "{}",
-            std::fs::read_to_string(args.out.join("report.md")).unwrap_or_default()
+            std::fs::read_to_string(out.join("report.md")).unwrap_or_default()
         );
-        println!("run directory: {}", args.out.display());
+        println!("run directory: {}", out.display());
     }
     Ok(())
 }

@@ -21,6 +21,7 @@ use super::error::ApiError;
 use super::manager::Manager;
 use super::spec::RunSpec;
 use super::store::{Status as RunStatus, StoredEvent};
+use super::sweeps::SweepView;
 use super::views::RunView;
 use super::watch::WatchItem;
 
@@ -149,6 +150,43 @@ pub fn run_to_pb(v: &RunView) -> pb::Run {
             })
             .collect(),
         sims_waiting: v.sims.as_ref().is_some_and(|s| s.waiting),
+        sweep_id: r.sweep.as_ref().map(|t| t.id.clone()).unwrap_or_default(),
+        sweep_index: r.sweep.as_ref().map_or(0, |t| t.index),
+        external: r.external,
+        worker: r.worker.clone().unwrap_or_default(),
+    }
+}
+
+pub fn sweep_to_pb(v: &SweepView) -> pb::Sweep {
+    let c = &v.counts;
+    pb::Sweep {
+        id: v.id.clone(),
+        name: v.name.clone(),
+        status: v.status.to_string(),
+        spec_json: v.spec.to_string(),
+        execution: v.execution.as_str().to_string(),
+        created_unix_ms: v.created_unix_ms,
+        updated_unix_ms: v.updated_unix_ms,
+        total_runs: v.total_runs,
+        counts: Some(pb::SweepCounts {
+            queued: c.queued,
+            running: c.running,
+            finished: c.finished,
+            failed: c.failed,
+            stopped: c.stopped,
+        }),
+        runs: v.runs.iter().flatten().map(run_to_pb).collect(),
+        comparison_json: v
+            .comparison
+            .as_ref()
+            .and_then(|c| serde_json::to_string(c).ok())
+            .unwrap_or_default(),
+        comparison_markdown: v
+            .comparison
+            .as_ref()
+            .map(|c| c.markdown.clone())
+            .unwrap_or_default(),
+        stop_requested: v.stop_requested,
     }
 }
 
@@ -254,6 +292,111 @@ impl Learner for LearnerService {
             })
         });
         Ok(Response::new(Box::pin(stream)))
+    }
+
+    async fn start_sweep(
+        &self,
+        request: Request<pb::StartSweepRequest>,
+    ) -> Result<Response<pb::Sweep>, Status> {
+        self.count();
+        self.authorize(&request)?;
+        let text = request.into_inner().spec_json;
+        let sweep = self.blocking(move |m| m.start_sweep(&text)).await?;
+        Ok(Response::new(sweep_to_pb(&sweep)))
+    }
+
+    async fn get_sweep(
+        &self,
+        request: Request<pb::GetSweepRequest>,
+    ) -> Result<Response<pb::Sweep>, Status> {
+        self.count();
+        let id = request.into_inner().id;
+        let sweep = self.blocking(move |m| m.sweep(&id, true)).await?;
+        Ok(Response::new(sweep_to_pb(&sweep)))
+    }
+
+    async fn list_sweeps(
+        &self,
+        _request: Request<pb::ListSweepsRequest>,
+    ) -> Result<Response<pb::ListSweepsResponse>, Status> {
+        self.count();
+        let sweeps = self.blocking(|m| m.sweeps()).await?;
+        Ok(Response::new(pb::ListSweepsResponse {
+            sweeps: sweeps.iter().map(sweep_to_pb).collect(),
+        }))
+    }
+
+    async fn stop_sweep(
+        &self,
+        request: Request<pb::StopSweepRequest>,
+    ) -> Result<Response<pb::Sweep>, Status> {
+        self.count();
+        self.authorize(&request)?;
+        let id = request.into_inner().id;
+        let sweep = self.blocking(move |m| m.stop_sweep(&id)).await?;
+        Ok(Response::new(sweep_to_pb(&sweep)))
+    }
+
+    async fn claim_sweep_run(
+        &self,
+        request: Request<pb::ClaimSweepRunRequest>,
+    ) -> Result<Response<pb::Run>, Status> {
+        self.count();
+        self.authorize(&request)?;
+        let req = request.into_inner();
+        let spec: RunSpec = serde_json::from_str(&req.spec_json).map_err(|e| {
+            self.rejected(ApiError::Invalid(format!(
+                "spec_json is not a run spec: {e}"
+            )))
+        })?;
+        let run = self
+            .blocking(move |m| {
+                m.claim_sweep_run(
+                    &req.sweep_id,
+                    req.index,
+                    &spec,
+                    &req.worker,
+                    req.resume_step,
+                )
+            })
+            .await?;
+        Ok(Response::new(run_to_pb(&run)))
+    }
+
+    async fn report_metrics(
+        &self,
+        request: Request<pb::ReportMetricsRequest>,
+    ) -> Result<Response<pb::ReportMetricsResponse>, Status> {
+        self.count();
+        self.authorize(&request)?;
+        let req = request.into_inner();
+        let events: Vec<gyro_learner::train::MetricEvent> = req
+            .events
+            .into_iter()
+            .map(|e| gyro_learner::train::MetricEvent {
+                key: e.key,
+                value: e.value,
+                step: e.step,
+                time: e.time,
+            })
+            .collect();
+        let last_seq = self
+            .blocking(move |m| m.report_metrics(&req.run_id, &events))
+            .await?;
+        Ok(Response::new(pb::ReportMetricsResponse { last_seq }))
+    }
+
+    async fn finish_sweep_run(
+        &self,
+        request: Request<pb::FinishSweepRunRequest>,
+    ) -> Result<Response<pb::Run>, Status> {
+        self.count();
+        self.authorize(&request)?;
+        let req = request.into_inner();
+        let run = self
+            .blocking(move |m| m.finish_sweep_run(&req.run_id, &req.report_json, &req.error))
+            .await?;
+        Ok(Response::new(run_to_pb(&run)))
     }
 
     async fn get_policy(

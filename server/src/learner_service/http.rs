@@ -15,10 +15,22 @@
 //! | `POST /api/runs/{id}/transitions` | one PushTransitions batch: body `{"observations","actions","rewards","next_observations","terminals","truncations"}` (flags as 0/1 numbers) → `{"accepted","rejected","accepted_batches","rejected_batches","errors"}` |
 //! | `GET /api/runs/{id}/metrics?key=K[,K…]&after=SEQ&limit=N` | `{"run":ID,"events":[EVENT…]}` |
 //! | `GET /api/runs/{id}/events?after=SEQ&key=K[,K…]` | SSE: `run` events (the RUN, first, on every status change and last), `metric` events (an EVENT, SSE id = its sequence number; `Last-Event-ID` resumes after it), then `end` once the run is finished, failed or stopped |
+//! | `GET /api/sweeps` | `{"sweeps":[SWEEP…]}`, newest first (without `runs` and `comparison`) |
+//! | `POST /api/sweeps` | body: a sweep spec (JSON) → 201 and the SWEEP (with `runs`) |
+//! | `GET /api/sweeps/{id}` | the SWEEP with `runs` and `comparison` (the runs so far) |
+//! | `POST /api/sweeps/{id}/stop` | stops every run of it that has not ended → the SWEEP |
+//!
+//! SWEEP = `{"id","name","status","spec","execution","created_unix_ms","updated_unix_ms",
+//! "total_runs","counts":{"queued","running","finished","failed","stopped"},"stop_requested"}`
+//! plus `"runs":[RUN…]` (by index) and `"comparison"` (`gyro_learner::compare::Comparison`:
+//! `methods`, `rows` with per-method `values` (mean, std, n, of) and printed `cells`,
+//! `reference_columns`, `success_by_updates`, `success_by_env_steps`, `mae_by_env_steps` (bands:
+//! `{"label","points":[{"x","mean","std","n"}]}`), `kl`, `markdown`).
 //!
 //! RUN = `{"id","spec":{"algo","dataset","offline_steps","online_steps","seed","settings","env"},
 //! "status","created_unix_ms","updated_unix_ms","error","step","total_steps","last_seq",
-//! "resumes","stop_requested","final_success_rate"}` plus, while it runs, `"actors":{"mode",
+//! "resumes","stop_requested","final_success_rate","sweep":{"id","index"}|null,"external",
+//! "worker"}` plus, while it runs, `"actors":{"mode",
 //! "act_requests","act_rows","transitions_accepted","transitions_rejected","open_streams",
 //! "last_push_unix_ms"}` and, on sim servers, `"sims":{"servers":[{"url","state","failures",
 //! "shards"}],"up","waiting","rehomes"}` (`state`: connected, reconnecting, down); EVENT = `{"seq","key","value","step","time"}`
@@ -194,6 +206,9 @@ pub fn router(manager: Arc<Manager>, token: Token) -> Router {
         .route("/api/runs/{id}/transitions", post(push_transitions))
         .route("/api/runs/{id}/metrics", get(metrics))
         .route("/api/runs/{id}/events", get(events))
+        .route("/api/sweeps", get(list_sweeps).post(start_sweep))
+        .route("/api/sweeps/{id}", get(get_sweep))
+        .route("/api/sweeps/{id}/stop", post(stop_sweep))
         .fallback(|| async { HttpError::new(StatusCode::NOT_FOUND, "not_found", "no such route") })
         .method_not_allowed_fallback(|| async {
             HttpError::new(
@@ -258,21 +273,7 @@ async fn start_run(
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Response, HttpError> {
     let body = body.map_err(body_rejection)?;
-    let json_type = headers
-        .get(header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|v| {
-            v.split(';')
-                .next()
-                .is_some_and(|t| t.trim().eq_ignore_ascii_case("application/json"))
-        });
-    if !json_type {
-        return Err(HttpError::new(
-            StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            "unsupported_media_type",
-            "a run spec must be sent as Content-Type: application/json",
-        ));
-    }
+    require_json(&headers, "a run spec")?;
     if body.iter().all(u8::is_ascii_whitespace) {
         return Err(HttpError::invalid(
             r#"the body must be a run spec, e.g. {"algo":"bc","dataset":"fl-noisy","offline_steps":1000}"#,
@@ -288,6 +289,76 @@ async fn start_run(
         Json(run),
     )
         .into_response())
+}
+
+/// 415 unless the request says its body is JSON.
+fn require_json(headers: &HeaderMap, what: &str) -> Result<(), HttpError> {
+    let json_type = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| {
+            v.split(';')
+                .next()
+                .is_some_and(|t| t.trim().eq_ignore_ascii_case("application/json"))
+        });
+    if json_type {
+        Ok(())
+    } else {
+        Err(HttpError::new(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+            format!("{what} must be sent as Content-Type: application/json"),
+        ))
+    }
+}
+
+async fn list_sweeps(State(state): State<AppState>) -> Result<Response, HttpError> {
+    let sweeps = blocking(&state, |m| m.sweeps()).await?;
+    Ok(Json(json!({ "sweeps": sweeps })).into_response())
+}
+
+async fn start_sweep(
+    State(state): State<AppState>,
+    _: Mutating,
+    headers: HeaderMap,
+    body: Result<Bytes, BytesRejection>,
+) -> Result<Response, HttpError> {
+    let body = body.map_err(body_rejection)?;
+    require_json(&headers, "a sweep spec")?;
+    let text = String::from_utf8(body.to_vec())
+        .map_err(|_| HttpError::invalid("the body is not UTF-8 text"))?;
+    if text.trim().is_empty() {
+        return Err(HttpError::invalid(
+            r#"the body must be a sweep spec, e.g. {"name":"s","base":{"algo":"sac","online_steps":1000},"grid":{"seed":[0,1,2]}}"#,
+        ));
+    }
+    let sweep = blocking(&state, move |m| m.start_sweep(&text)).await?;
+    let location = format!("/api/sweeps/{}", sweep.id);
+    Ok((
+        StatusCode::CREATED,
+        [(header::LOCATION, location)],
+        Json(sweep),
+    )
+        .into_response())
+}
+
+async fn get_sweep(
+    State(state): State<AppState>,
+    id: Result<Path<String>, PathRejection>,
+) -> Result<Response, HttpError> {
+    let Path(id) = id.map_err(path_rejection)?;
+    let sweep = blocking(&state, move |m| m.sweep(&id, true)).await?;
+    Ok(Json(sweep).into_response())
+}
+
+async fn stop_sweep(
+    State(state): State<AppState>,
+    _: Mutating,
+    id: Result<Path<String>, PathRejection>,
+) -> Result<Response, HttpError> {
+    let Path(id) = id.map_err(path_rejection)?;
+    let sweep = blocking(&state, move |m| m.stop_sweep(&id)).await?;
+    Ok(Json(sweep).into_response())
 }
 
 async fn get_run(

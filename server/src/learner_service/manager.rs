@@ -12,6 +12,7 @@
 //! | `run_thread.rs` | a run's thread: preparing, training, reports, how it ended; the metric sink |
 //! | `watch.rs` | following a run (backlog, then live events) and waiting for it to settle |
 //! | `policy.rs` | GetPolicy: the latest checkpoint's files |
+//! | `sweeps.rs` | sweeps: start / get / list / stop, and the reports of external sweeps' workers |
 //! | `views.rs` | [`RunView`]: a run as both APIs show it |
 //! | `error.rs` | [`ApiError`], the errors every method returns |
 //!
@@ -97,7 +98,7 @@ impl Active {
 #[derive(Default)]
 pub(super) struct State {
     pub(super) active: HashMap<String, Active>,
-    queue: VecDeque<String>,
+    pub(super) queue: VecDeque<String>,
     pub(super) stop_requested: HashSet<String>,
 }
 
@@ -198,7 +199,7 @@ impl Manager {
     }
 
     /// The row with the live state `st` holds about it.
-    fn view_in(st: &State, row: RunRow) -> RunView {
+    pub(super) fn view_in(st: &State, row: RunRow) -> RunView {
         let live = st.active.get(&row.id).filter(|_| !row.status.is_terminal());
         RunView {
             stop_requested: !row.status.is_terminal() && st.stop_requested.contains(&row.id),
@@ -310,6 +311,16 @@ impl Manager {
             return Ok(self.view(row));
         }
         drop(st);
+        if row.external && !row.status.is_terminal() {
+            // Its worker learns it at its next report and stops.
+            let row = self
+                .store
+                .set_status(id, Status::Stopped, None)
+                .map_err(ApiError::internal)?;
+            self.counters.runs_stopped.fetch_add(1, Ordering::Relaxed);
+            tracing::info!(run = id, "external run stopped");
+            return Ok(self.publish(row));
+        }
         match row.status {
             Status::Stopped => Ok(self.view(row)),
             Status::Finished | Status::Failed => Err(ApiError::Conflict(format!(

@@ -9,6 +9,7 @@
 //! | [`run_thread`] | a run's thread: preparing and training it, its reports, its metric sink |
 //! | [`watch`] | following a run (WatchRun, SSE): stored backlog, then live events |
 //! | [`policy`] | GetPolicy: the latest checkpoint's files |
+//! | [`sweeps`] | sweeps of many runs: start, get (with the comparison), list, stop; external workers' reports |
 //! | [`views`] | a run as both APIs show it |
 //! | [`error`] | [`ApiError`](error::ApiError) and its one mapping to gRPC statuses and HTTP codes |
 //! | [`actors`] | the hand-off of Act and PushTransitions to a run's thread |
@@ -31,6 +32,7 @@ pub mod policy;
 pub mod run_thread;
 pub mod spec;
 pub mod store;
+pub mod sweeps;
 pub mod views;
 pub mod watch;
 

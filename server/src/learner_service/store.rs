@@ -1,5 +1,5 @@
-//! The run store: one SQLite file (`DATA/runs.sqlite`, WAL mode) with the runs and their metric
-//! events. Checkpoints and reports are files under `DATA/runs/ID/` (written by the run threads).
+//! The run store: one SQLite file (`DATA/runs.sqlite`, WAL mode) with the runs, their metric
+//! events and the sweeps they belong to. Checkpoints and reports are files under `DATA/runs/ID/` (written by the run threads).
 //!
 //! Two connections: one for writes (run threads and the manager, serialized by its mutex) and one
 //! for reads, so queries from HTTP and gRPC handlers never wait behind a write transaction (WAL
@@ -14,10 +14,13 @@ use gyro_learner::train::MetricEvent;
 use rusqlite::{params, Connection, OptionalExtension, Row};
 use serde::Serialize;
 
+use gyro_learner::run::Execution;
+
 use super::spec::RunSpec;
 
-/// Schema version in `PRAGMA user_version`.
-const SCHEMA_VERSION: i64 = 1;
+/// Schema version in `PRAGMA user_version`. 2: sweeps, and the runs' sweep, index, external
+/// flag and worker (a version-1 file is migrated when opened).
+const SCHEMA_VERSION: i64 = 2;
 
 const SCHEMA: &str = "
 CREATE TABLE IF NOT EXISTS runs (
@@ -44,7 +47,25 @@ CREATE TABLE IF NOT EXISTS metrics (
     PRIMARY KEY (run_id, seq)
 ) WITHOUT ROWID;
 CREATE INDEX IF NOT EXISTS metrics_by_key ON metrics (run_id, key, seq);
+CREATE TABLE IF NOT EXISTS sweeps (
+    n INTEGER PRIMARY KEY,
+    id TEXT NOT NULL UNIQUE,
+    name TEXT NOT NULL,
+    spec TEXT NOT NULL,
+    execution TEXT NOT NULL CHECK (execution IN ('local', 'external')),
+    created_ms INTEGER NOT NULL,
+    updated_ms INTEGER NOT NULL,
+    stop_requested INTEGER NOT NULL DEFAULT 0
+);
 ";
+
+/// Columns version 2 added to `runs` (added to a version-1 file by `ALTER TABLE`).
+const RUN_COLUMNS_V2: [(&str, &str); 4] = [
+    ("sweep_id", "TEXT REFERENCES sweeps(id)"),
+    ("sweep_index", "INTEGER"),
+    ("external", "INTEGER NOT NULL DEFAULT 0"),
+    ("worker", "TEXT"),
+];
 
 /// A run's status, as stored (`queued`, `running`, `finished`, `failed`, `stopped`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize)]
@@ -100,6 +121,30 @@ pub struct RunRow {
     pub last_seq: u64,
     pub resumes: u32,
     pub final_success_rate: Option<f64>,
+    /// The sweep the run belongs to, and its index there.
+    pub sweep: Option<SweepTag>,
+    /// Trained by a worker of an external sweep (never scheduled here).
+    pub external: bool,
+    pub worker: Option<String>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct SweepTag {
+    pub id: String,
+    pub index: u32,
+}
+
+/// One stored sweep.
+#[derive(Clone, Debug, Serialize)]
+pub struct SweepRow {
+    pub id: String,
+    pub name: String,
+    /// The sweep spec as given (JSON text).
+    pub spec: String,
+    pub execution: Execution,
+    pub created_unix_ms: i64,
+    pub updated_unix_ms: i64,
+    pub stop_requested: bool,
 }
 
 /// One stored metric event (`value` is `None` for NaN, which SQLite stores as NULL).
@@ -129,7 +174,10 @@ fn lock(m: &Mutex<Connection>) -> MutexGuard<'_, Connection> {
 }
 
 const RUN_COLUMNS: &str = "id, spec, status, created_ms, updated_ms, error, step, total_steps, \
-                           last_seq, resumes, final_success_rate";
+                           last_seq, resumes, final_success_rate, sweep_id, sweep_index, \
+                           external, worker";
+
+const SWEEP_COLUMNS: &str = "id, name, spec, execution, created_ms, updated_ms, stop_requested";
 
 fn run_row(row: &Row<'_>) -> rusqlite::Result<RunRow> {
     let spec: String = row.get(1)?;
@@ -149,6 +197,34 @@ fn run_row(row: &Row<'_>) -> rusqlite::Result<RunRow> {
         last_seq: row.get::<_, i64>(8)? as u64,
         resumes: row.get::<_, i64>(9)? as u32,
         final_success_rate: row.get(10)?,
+        sweep: row
+            .get::<_, Option<String>>(11)?
+            .map(|id| -> rusqlite::Result<SweepTag> {
+                Ok(SweepTag {
+                    id,
+                    index: row.get::<_, Option<i64>>(12)?.unwrap_or(0) as u32,
+                })
+            })
+            .transpose()?,
+        external: row.get::<_, i64>(13)? != 0,
+        worker: row.get(14)?,
+    })
+}
+
+fn sweep_row(row: &Row<'_>) -> rusqlite::Result<SweepRow> {
+    let execution: String = row.get(3)?;
+    Ok(SweepRow {
+        id: row.get(0)?,
+        name: row.get(1)?,
+        spec: row.get(2)?,
+        execution: if execution == "external" {
+            Execution::External
+        } else {
+            Execution::Local
+        },
+        created_unix_ms: row.get(4)?,
+        updated_unix_ms: row.get(5)?,
+        stop_requested: row.get::<_, i64>(6)? != 0,
     })
 }
 
@@ -188,6 +264,20 @@ impl Store {
         write
             .execute_batch(SCHEMA)
             .with_context(|| format!("cannot create the tables in {}", path.display()))?;
+        let have: Vec<String> = write
+            .prepare("SELECT name FROM pragma_table_info('runs')")?
+            .query_map([], |r| r.get(0))?
+            .collect::<rusqlite::Result<_>>()?;
+        for (column, decl) in RUN_COLUMNS_V2 {
+            if !have.iter().any(|c| c == column) {
+                write
+                    .execute_batch(&format!("ALTER TABLE runs ADD COLUMN {column} {decl}"))
+                    .with_context(|| format!("cannot migrate {} to schema 2", path.display()))?;
+            }
+        }
+        write.execute_batch(
+            "CREATE INDEX IF NOT EXISTS runs_by_sweep ON runs (sweep_id, sweep_index)",
+        )?;
         write.execute_batch(&format!("PRAGMA user_version = {SCHEMA_VERSION}"))?;
         let read = open_connection(path)?;
         Ok(Store {
@@ -223,6 +313,129 @@ impl Store {
         Ok(row)
     }
 
+    /// Creates a sweep `sweep-N` and its runs (queued; `external` ones are never scheduled
+    /// here), in one transaction: all of them or none.
+    pub fn create_sweep(
+        &self,
+        name: &str,
+        spec_text: &str,
+        execution: Execution,
+        runs: &[(RunSpec, u64)],
+    ) -> anyhow::Result<(SweepRow, Vec<RunRow>)> {
+        let mut conn = lock(&self.write);
+        let tx = conn.transaction()?;
+        let n: i64 = tx.query_row("SELECT COALESCE(MAX(n), 0) + 1 FROM sweeps", [], |r| {
+            r.get(0)
+        })?;
+        let id = format!("sweep-{n}");
+        let now = now_ms();
+        tx.execute(
+            "INSERT INTO sweeps (n, id, name, spec, execution, created_ms, updated_ms) \
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?6)",
+            params![n, id, name, spec_text, execution.as_str(), now],
+        )?;
+        let external = execution == Execution::External;
+        let mut run_n: i64 =
+            tx.query_row("SELECT COALESCE(MAX(n), 0) FROM runs", [], |r| r.get(0))?;
+        let mut rows = Vec::with_capacity(runs.len());
+        {
+            let mut insert = tx.prepare_cached(
+                "INSERT INTO runs (n, id, spec, status, created_ms, updated_ms, total_steps, \
+                 sweep_id, sweep_index, external) VALUES (?1, ?2, ?3, 'queued', ?4, ?4, ?5, ?6, ?7, ?8)",
+            )?;
+            let mut select =
+                tx.prepare_cached(&format!("SELECT {RUN_COLUMNS} FROM runs WHERE n = ?1"))?;
+            for (index, (spec, total_steps)) in runs.iter().enumerate() {
+                run_n += 1;
+                insert.execute(params![
+                    run_n,
+                    format!("run-{run_n}"),
+                    serde_json::to_string(spec)?,
+                    now,
+                    *total_steps as i64,
+                    id,
+                    index as i64,
+                    external as i64
+                ])?;
+                rows.push(select.query_row([run_n], run_row)?);
+            }
+        }
+        let sweep = tx.query_row(
+            &format!("SELECT {SWEEP_COLUMNS} FROM sweeps WHERE id = ?1"),
+            [&id],
+            sweep_row,
+        )?;
+        tx.commit()?;
+        Ok((sweep, rows))
+    }
+
+    pub fn get_sweep(&self, id: &str) -> anyhow::Result<Option<SweepRow>> {
+        let conn = lock(&self.read);
+        Ok(conn
+            .query_row(
+                &format!("SELECT {SWEEP_COLUMNS} FROM sweeps WHERE id = ?1"),
+                [id],
+                sweep_row,
+            )
+            .optional()?)
+    }
+
+    /// Every sweep, newest first.
+    pub fn list_sweeps(&self) -> anyhow::Result<Vec<SweepRow>> {
+        let conn = lock(&self.read);
+        let mut stmt = conn.prepare(&format!(
+            "SELECT {SWEEP_COLUMNS} FROM sweeps ORDER BY n DESC"
+        ))?;
+        let rows = stmt.query_map([], sweep_row)?;
+        Ok(rows.collect::<rusqlite::Result<_>>()?)
+    }
+
+    /// The runs of a sweep, by index.
+    pub fn sweep_runs(&self, id: &str) -> anyhow::Result<Vec<RunRow>> {
+        let conn = lock(&self.read);
+        let mut stmt = conn.prepare_cached(&format!(
+            "SELECT {RUN_COLUMNS} FROM runs WHERE sweep_id = ?1 ORDER BY sweep_index"
+        ))?;
+        let rows = stmt.query_map([id], run_row)?;
+        Ok(rows.collect::<rusqlite::Result<_>>()?)
+    }
+
+    /// Run `index` of a sweep.
+    pub fn sweep_run(&self, id: &str, index: u32) -> anyhow::Result<Option<RunRow>> {
+        let conn = lock(&self.read);
+        Ok(conn
+            .query_row(
+                &format!("SELECT {RUN_COLUMNS} FROM runs WHERE sweep_id = ?1 AND sweep_index = ?2"),
+                params![id, index as i64],
+                run_row,
+            )
+            .optional()?)
+    }
+
+    pub fn set_sweep_stop_requested(&self, id: &str) -> anyhow::Result<()> {
+        lock(&self.write).execute(
+            "UPDATE sweeps SET stop_requested = 1, updated_ms = ?2 WHERE id = ?1",
+            params![id, now_ms()],
+        )?;
+        Ok(())
+    }
+
+    /// Marks an external run as claimed by `worker` (running); returns it.
+    pub fn claim(&self, id: &str, worker: &str) -> anyhow::Result<RunRow> {
+        let conn = lock(&self.write);
+        conn.execute(
+            "UPDATE runs SET status = 'running', worker = ?2, error = NULL, updated_ms = ?3, \
+             resumes = resumes + (CASE WHEN status = 'running' OR worker IS NOT NULL THEN 1 ELSE 0 END) \
+             WHERE id = ?1",
+            params![id, worker, now_ms()],
+        )?;
+        Ok(conn.query_row(
+            &format!("SELECT {RUN_COLUMNS} FROM runs WHERE id = ?1"),
+            [id],
+            run_row,
+        )?)
+    }
+
     pub fn get(&self, id: &str) -> anyhow::Result<Option<RunRow>> {
         let conn = lock(&self.read);
         Ok(conn
@@ -242,10 +455,12 @@ impl Store {
         Ok(rows.collect::<rusqlite::Result<_>>()?)
     }
 
-    /// Ids of the runs with `status`, oldest first.
+    /// Ids of the runs with `status` that this server trains (not those of external sweeps),
+    /// oldest first.
     pub fn ids_with_status(&self, status: Status) -> anyhow::Result<Vec<String>> {
         let conn = lock(&self.read);
-        let mut stmt = conn.prepare("SELECT id FROM runs WHERE status = ?1 ORDER BY n")?;
+        let mut stmt =
+            conn.prepare("SELECT id FROM runs WHERE status = ?1 AND external = 0 ORDER BY n")?;
         let rows = stmt.query_map([status.as_str()], |r| r.get(0))?;
         Ok(rows.collect::<rusqlite::Result<_>>()?)
     }
