@@ -10,7 +10,15 @@
 #     failover), then starts sim-1 again;
 #  5. restarts the learner container and sees the run resume from the volume (`resumes` = 1,
 #     its step goes on from the last checkpoint) and train on, then stops it with gyroctl;
-#  6. tears everything down (containers, network, volumes, its images), also on failure.
+#  6. an external sweep (4 runs: BC with a short online phase on the sims, TRQAM offline; 2
+#     seeds) started with `gyroctl sweeps start`, trained by two worker containers
+#     (deploy/docker-compose.sweep.yml: worker-0 the even indices, worker-1 the odd ones):
+#     refuses a worker with a wrong token and one of an unknown sweep; kills worker-1 in the
+#     middle of its run (the run stays `running` with worker-1), starts the container again (it
+#     resumes from its checkpoint on the sweep's volume: `resumes` = 1, the learner drops the
+#     events after the checkpoint, the run finishes with every event once); then every run is
+#     finished and reported, split between the two workers, and the comparison table is full;
+#  7. tears everything down (containers, network, volumes, its images), also on failure.
 #
 #   deploy/cluster-test.sh [--build] [--keep-images]
 #
@@ -69,7 +77,14 @@ prom=http://127.0.0.1:$GYRO_PROMETHEUS_PORT
 
 t() { timeout --foreground "$@"; }
 compose() { t 120 "${compose_cmd[@]}" -p "$project" -f deploy/docker-compose.yml "$@" </dev/null; }
+# With the sweep workers (needs GYRO_SWEEP_FILE and GYRO_SWEEP_ID, set by step 6).
+compose_sweep() {
+    t 120 "${compose_cmd[@]}" -p "$project" -f deploy/docker-compose.yml \
+        -f deploy/docker-compose.sweep.yml "$@" </dev/null
+}
 cid() { compose ps -q "$1"; }
+sweep_tmp=
+worker0_pid=
 
 cleanup() {
     local rc=$?
@@ -78,9 +93,22 @@ cleanup() {
     if [ "$rc" != 0 ]; then
         log "failed (exit $rc); logs of the cluster:"
         compose logs --no-color --tail=40 2>&1 || true
+        for f in "${sweep_tmp:-/nonexistent}"/worker-*.log; do
+            [ -f "$f" ] && { echo "--- $(basename "$f")"; tail -n 20 "$f"; }
+        done
+        [ -z "${w1:-}" ] || { echo "--- $w1"; t 10 docker logs --tail 20 "$w1" 2>&1; } || true
     fi
     log "tearing down project $project"
+    if [ -n "$worker0_pid" ]; then
+        kill "$worker0_pid" 2>/dev/null || true
+        wait "$worker0_pid" 2>/dev/null || true
+    fi
+    if [ -n "${GYRO_SWEEP_ID:-}" ]; then
+        compose_sweep down -v --remove-orphans >/dev/null 2>&1 || true
+        t 30 docker volume rm -f "$GYRO_SWEEP_VOLUME_PREFIX-$GYRO_SWEEP_ID" >/dev/null 2>&1 || true
+    fi
     compose down -v --remove-orphans >/dev/null 2>&1 || true
+    [ -z "$sweep_tmp" ] || rm -rf "$sweep_tmp"
     if [ "$keep_images" = 0 ]; then
         t 60 docker rmi "gyro-server:$tag" "gyroctl:$tag" "gyro-prometheus:$tag" >/dev/null 2>&1 || true
     fi
@@ -92,15 +120,18 @@ trap 'log "interrupted (time limit ${limit}s or a signal)"; exit 124' INT TERM
 
 # GET PATH on the learner's HTTP API, printed; fails on a non-2xx status.
 api() { curl -fsS --max-time 5 "$http$1"; }
-# run_fields FIELD…: fields of the run, space-separated (use as f=$(run_fields …)).
-run_fields() {
-    local body
-    body=$(api "/api/runs/$run_id") || fail "GET /api/runs/$run_id failed"
+# fields_of RUN FIELD…: fields of a run, space-separated (use as f=$(fields_of …)).
+fields_of() {
+    local body id=$1
+    shift
+    body=$(api "/api/runs/$id") || fail "GET /api/runs/$id failed"
     python3 -c '
 import json, sys
 r = json.loads(sys.argv[1])
 print(*(r[k] for k in sys.argv[2:]))' "$body" "$@"
 }
+# run_fields FIELD…: fields of the TD3 run.
+run_fields() { fields_of "$run_id" "$@"; }
 wait_healthy() { # SERVICE SECONDS
     local deadline=$((SECONDS + $2)) state
     while :; do
@@ -228,4 +259,162 @@ while :; do
     sleep 1
 done
 log "run $run_id stopped at step $step after one resume"
+
+# 6. An external sweep: its runs are trained by worker containers, not by the learner. 4 runs
+# (index i: BC for even i, TRQAM for odd i, seed i/2): BC has a 300-step online phase, stepped
+# on sim-1 and sim-2 (the workers' --sim); TRQAM trains 3000 updates offline (≈ 15 s alone
+# here), a checkpoint every 250, so that a worker can be killed in the middle of it.
+sweep_tmp=$(mktemp -d)
+chmod 755 "$sweep_tmp"
+cat >"$sweep_tmp/sweep.json" <<'JSON'
+{
+  "name": "cluster-test",
+  "description": "deploy/cluster-test.sh: BC (300 online steps on the sims) and TRQAM offline, 2 seeds, trained by two workers",
+  "base": {
+    "dataset": "fl-noisy",
+    "offline_steps": 3000,
+    "settings": {
+      "dataset_episodes": 200, "hidden": "16x2", "pretrain_steps": 50, "eval_every": 500,
+      "eval_trials": 10, "final_eval_trials": 20, "log_every": 20, "checkpoint_every": 250
+    }
+  },
+  "runs": [
+    {"algo": "bc", "online_steps": 300},
+    {"algo": "trqam", "settings": {"critic_hidden": "16x2"}}
+  ],
+  "grid": {"seed": [0, 1]},
+  "execution": "external"
+}
+JSON
+chmod 644 "$sweep_tmp/sweep.json"
+export GYRO_SWEEP_FILE=$sweep_tmp/sweep.json GYRO_SWEEP_VOLUME_PREFIX=$project-sweep
+out=$(compose run --rm -T -v "$GYRO_SWEEP_FILE:/sweep.json:ro" gyroctl --json sweeps start /sweep.json \
+    2>/dev/null) || fail "gyroctl sweeps start: $out"
+sweep_runs=$(python3 -c '
+import json, sys
+s = json.loads(sys.argv[1])
+assert s["execution"] == "external" and s["status"] == "queued", s
+print(s["id"], *(r["id"] for r in s["runs"]))' "$out") || fail "unexpected sweep: $out"
+read -r sweep_id r0 r1 r2 r3 extra <<<"$sweep_runs"
+[ -n "$r3" ] && [ -z "$extra" ] || fail "the sweep's runs are not 4: $sweep_runs"
+export GYRO_SWEEP_ID=$sweep_id
+log "sweep $sweep_id started (external; runs $r0 $r1 $r2 $r3); run directories on volume $GYRO_SWEEP_VOLUME_PREFIX-$sweep_id"
+
+# Bad input: the learner refuses both workers at their claim, and the run does not change.
+rc=0
+bad=$(compose_sweep run --rm -T -e GYRO_TOKEN=not-the-token -e JOB_COMPLETION_INDEX=0 worker-0 2>&1) || rc=$?
+[ "$rc" != 0 ] || fail "a worker with a wrong token exited 0: $bad"
+grep -q "cannot claim run 0 of $sweep_id" <<<"$bad" && grep -qiE "unauthenticated|authentication credentials" <<<"$bad" ||
+    fail "a worker with a wrong token did not say UNAUTHENTICATED: $bad"
+log "a worker with a wrong token exits $rc: $(grep -m1 '^error:' <<<"$bad" || tail -1 <<<"$bad")"
+rc=0
+bad=$(compose_sweep run --rm -T -e GYRO_SWEEP_ID=sweep-999 -e JOB_COMPLETION_INDEX=0 worker-0 2>&1) || rc=$?
+[ "$rc" != 0 ] || fail "a worker of an unknown sweep exited 0: $bad"
+grep -qiE "not.?found" <<<"$bad" && grep -q 'no sweep `sweep-999`' <<<"$bad" ||
+    fail "a worker of an unknown sweep did not say NOT_FOUND: $bad"
+log "a worker of an unknown sweep exits $rc: $(grep -m1 '^error:' <<<"$bad" || tail -1 <<<"$bad")"
+f=$(fields_of "$r0" status worker resumes)
+[ "$f" = "queued None 0" ] || fail "run $r0 after two refused claims: $f (status worker resumes)"
+
+# worker-0: indices 0 and 2, a container each, one after the other (the images have no shell:
+# the loop is here). Meanwhile worker-1 trains index 1, detached, to be killed.
+(
+    for i in 0 2; do
+        rc=0
+        compose_sweep run --rm -T -e JOB_COMPLETION_INDEX=$i worker-0 >"$sweep_tmp/worker-0-$i.log" 2>&1 || rc=$?
+        echo "$rc" >"$sweep_tmp/worker-0-$i.rc"
+        [ "$rc" = 0 ] || exit "$rc"
+    done
+) &
+worker0_pid=$!
+w1=$(compose_sweep run -d -e JOB_COMPLETION_INDEX=1 worker-1 2>/dev/null | tail -1)
+t 10 docker inspect "$w1" >/dev/null 2>&1 || fail "no worker-1 container ($w1)"
+log "workers started: worker-0 (indices 0 and 2, one after the other), worker-1 (index 1: container $w1)"
+
+deadline=$((SECONDS + 90))
+while :; do
+    f=$(fields_of "$r1" status worker step)
+    read -r status worker step <<<"$f"
+    case "$status" in running|queued) ;; *) fail "run $r1 (index 1) is $status at step $step" ;; esac
+    [ "$status" = running ] && [ "$step" -ge 1000 ] && break
+    [ "$SECONDS" -lt "$deadline" ] || fail "run $r1 (index 1) at step $step ($status) after 90 s"
+    sleep 0.5
+done
+[ "$worker" = worker-1 ] || fail "run $r1 (index 1) is trained by $worker, not worker-1"
+t 20 docker kill "$w1" >/dev/null
+t 60 docker wait "$w1" >/dev/null || true
+killed=$(fields_of "$r1" step)
+log "killed worker-1 (docker kill) at step $killed of run $r1 (index 1)"
+sleep 3
+f=$(fields_of "$r1" status worker step)
+read -r status worker step <<<"$f"
+[ "$status" = running ] && [ "$worker" = worker-1 ] && [ "$step" = "$killed" ] ||
+    fail "3 s after the kill run $r1 is $status with worker $worker at step $step"
+state=$(t 10 docker inspect -f '{{.State.Status}}, exit code {{.State.ExitCode}}' "$w1")
+log "3 s later: run $r1 is still $status with worker $worker at step $step (the container: $state; nothing else claims the run)"
+
+t 30 docker start "$w1" >/dev/null
+deadline=$((SECONDS + 60))
+until f=$(fields_of "$r1" resumes) && [ "$f" -ge 1 ]; do
+    [ "$SECONDS" -lt "$deadline" ] || fail "the restarted worker-1 did not claim $r1 again within 60 s"
+    sleep 0.5
+done
+claim=$(compose logs --no-color learner 2>/dev/null | grep "external run claimed" | grep "$r1" | tail -1)
+resumed_from=$(grep -o 'resume_step=Some([0-9]*)' <<<"$claim" | grep -o '[0-9][0-9]*' || true)
+dropped=$(grep -o 'dropped=[0-9]*' <<<"$claim" | cut -d= -f2 || true)
+[ -n "$resumed_from" ] || fail "the learner logged no claim of $r1 with resume_step=Some(N): $claim"
+[ "$resumed_from" -gt 0 ] && [ "$resumed_from" -le "$killed" ] && [ $((killed - resumed_from)) -le 250 ] ||
+    fail "worker-1 resumed $r1 from step $resumed_from, killed at step $killed (a checkpoint every 250)"
+log "started worker-1's container again: it resumed $r1 from its checkpoint step-$resumed_from on the volume; the learner dropped the ${dropped:-?} events measured after it (resumes=$f)"
+rc=$(t 120 docker wait "$w1") || fail "worker-1 (index 1) did not end within 120 s of its restart"
+[ "$rc" = 0 ] || { t 10 docker logs --tail 20 "$w1" >&3 2>&1; fail "worker-1 (index 1) exited $rc after its restart"; }
+f=$(fields_of "$r1" status resumes)
+[ "$f" = "finished 1" ] || fail "run $r1 after its resumed worker ended: $f (status resumes)"
+# Every event once: those measured after the checkpoint were dropped, then measured again.
+api "/api/runs/$r1/metrics?key=train/bc_loss&limit=100000" | python3 -c '
+import json, sys
+steps = [e["step"] for e in json.load(sys.stdin)["events"]]
+assert steps == list(range(20, 3001, 20)), f"{len(steps)} events at steps {steps[:4]}…{steps[-4:]}"
+' || fail "run $r1's train/bc_loss events are not steps 20, 40, …, 3000, each once"
+log "run $r1 finished after one resume; its train/bc_loss events are steps 20, 40, …, 3000, each once"
+
+rc=0
+compose_sweep run --rm -T -e JOB_COMPLETION_INDEX=3 worker-1 >"$sweep_tmp/worker-1-3.log" 2>&1 || rc=$?
+[ "$rc" = 0 ] || { tail -20 "$sweep_tmp/worker-1-3.log" >&3; fail "worker-1 (index 3) exited $rc"; }
+rc=0
+wait "$worker0_pid" || rc=$?
+worker0_pid=
+for i in 0 2; do
+    [ "$(cat "$sweep_tmp/worker-0-$i.rc" 2>/dev/null)" = 0 ] ||
+        { tail -20 "$sweep_tmp/worker-0-$i.log" >&3 2>/dev/null; fail "worker-0 (index $i) failed (its loop exited $rc)"; }
+    grep -q "remote environment connected.*2/2 sim servers up" "$sweep_tmp/worker-0-$i.log" ||
+        fail "worker-0 (index $i: BC with an online phase) did not step on both sims"
+done
+log "worker-0 trained indices 0 and 2 (their online phases on sim-1 and sim-2), worker-1 index 3"
+
+# The sweep: every run finished and reported, by the worker of its index's parity; the
+# comparison has every method's success rate over both seeds.
+api "/api/sweeps/$sweep_id" >"$sweep_tmp/sweep.final.json" || fail "GET /api/sweeps/$sweep_id"
+python3 - "$sweep_tmp/sweep.final.json" >&3 <<'PY' || fail "the finished sweep is not what it should be"
+import json, sys
+s = json.load(open(sys.argv[1]))
+assert s["status"] == "finished" and s["counts"]["finished"] == 4, (s["status"], s["counts"])
+split = {}
+for i, r in enumerate(s["runs"]):
+    assert r["external"] and r["status"] == "finished", r
+    assert r["worker"] == f"worker-{i % 2}", (i, r["worker"])
+    assert r["final_success_rate"] is not None, r
+    assert r["resumes"] == (1 if i == 1 else 0), (i, r["resumes"])
+    split.setdefault(r["worker"], []).append(f"{i} ({r['spec']['algo']}, {r['id']}, resumes {r['resumes']})")
+c = s["comparison"]
+methods = [m["label"] for m in c["methods"]]
+assert len(methods) == 2 and all(m["reported"] == 2 for m in c["methods"]), c["methods"]
+row = next(r for r in c["rows"] if r["metric"].startswith("success"))
+for (theta, _), cell in zip(row["values"], row["cells"]):
+    assert theta["n"] == theta["of"] == 2 and "—" not in cell and "/2)" not in cell, row
+for w, runs in sorted(split.items()):
+    print(f"    {w}: indices {'; '.join(runs)}")
+print(f"    comparison, {row['metric']}: " + "; ".join(f"{m}: {c}" for m, c in zip(methods, row["cells"])))
+PY
+log "sweep $sweep_id finished: 4 runs reported, split between worker-0 and worker-1; every method's success rate is in its comparison"
 log "PASS"

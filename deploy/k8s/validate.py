@@ -1,33 +1,56 @@
 #!/usr/bin/env python3
 """Offline validation of deploy/k8s (run by deploy/k8s/validate.sh, which installs the deps).
 
-1. Renders the kustomization: with `kubectl kustomize` (or `kustomize build`) when installed,
+Two kustomizations: deploy/k8s (the learner and the sims) and deploy/k8s/sweep (the Indexed Job
+of one external sweep's workers and its ReadWriteMany claim, applied on top of the first).
+
+1. Renders each kustomization: with `kubectl kustomize` (or `kustomize build`) when installed,
    and always with the small renderer below (namespace, labels, images, resources: the only
    kustomize features the manifests use); when both ran, their outputs must agree.
 2. Validates every rendered object against the Kubernetes OpenAPI schemas bundled in the
-   PyPI package kubernetes-validate, strictly (unknown fields are errors), for Kubernetes 1.27
-   (the first with gRPC probes) and the newest version the package bundles.
-3. Checks what schemas cannot: Services select pod templates and name existing container
-   ports; probes use declared ports; the sim Service is headless and governs the StatefulSet;
-   GYRO_SIMS lists exactly the StatefulSet's pod names; every ConfigMap, key and PVC referenced
-   is rendered (the Secret gyro-token is created by hand: see deploy/README.md); pods run as
-   the images' user (uid 10001); everything lands in one namespace.
-4. Makes sure the validator is not vacuous: a copy with an unknown field must fail.
+   PyPI package kubernetes-validate, strictly (unknown fields are errors): deploy/k8s for
+   Kubernetes 1.27 (the first with gRPC probes), deploy/k8s/sweep for 1.29 (the first with
+   backoffLimitPerIndex on by default; 1.27's schema must reject it), both for the newest
+   version the package bundles.
+3. Checks what schemas cannot, over both renderings together: Services select pod templates
+   and name existing container ports; probes use declared ports (long-running workloads have
+   readiness and liveness probes; Jobs need none); the sim Service is headless and governs the
+   StatefulSet; GYRO_SIMS lists exactly the StatefulSet's pod names; every ConfigMap, key, PVC
+   and Secret referenced (env, envFrom, volumes) is rendered or one of the documented
+   user-created ones (the Secret gyro-token; the ConfigMap gyro-sweep with keys sweep.json and
+   sweep-id: see deploy/README.md); pods run as the images' user (uid 10001); everything lands
+   in one namespace. The sweep Job: Indexed, restartPolicy Never, per-index backoff, every
+   $(VAR) in its args declared, its --sweep file mounted from gyro-sweep, its --out on a
+   ReadWriteMany claim and per index, its learner URL a rendered Service's gRPC port, its --sim
+   list GYRO_SIMS.
+4. Makes sure the validator is not vacuous: a copy with an unknown field must fail the schema,
+   and broken copies of the sweep Job (another --sim list, an undeclared variable, --out
+   without the index) must fail the checks of 3.
 
 Exit status 0 when all pass; prints what was checked.
 """
 
 import copy
 import os
+import re
 import shutil
 import subprocess
 import sys
+import urllib.parse
 
 import kubernetes_validate
 import yaml
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-EXTERNAL_SECRETS = {"gyro-token"}
+# (directory, name, the oldest Kubernetes version it supports)
+KUSTOMIZATIONS = [
+    (HERE, "deploy/k8s", "1.27.0"),
+    (os.path.join(HERE, "sweep"), "deploy/k8s/sweep", "1.29.0"),
+]
+# Created by the user beside the manifests (deploy/README.md), never rendered: name -> keys.
+EXTERNAL_SECRETS = {"gyro-token": {"token"}}
+EXTERNAL_CONFIGMAPS = {"gyro-sweep": {"sweep.json", "sweep-id"}}
+LONG_RUNNING = ("Deployment", "StatefulSet", "DaemonSet")
 IMAGE_UID = 10001
 errors = []
 
@@ -102,11 +125,25 @@ def check_semantics(objs):
     if ns not in by_kind.get("Namespace", {}):
         error(f"namespace {ns} is not rendered")
 
+    def configmap_keys(name):
+        if name in by_kind.get("ConfigMap", {}):
+            return set(by_kind["ConfigMap"][name].get("data", {}))
+        return EXTERNAL_CONFIGMAPS.get(name)
+
+    def secret_keys(name):
+        if name in by_kind.get("Secret", {}):
+            s = by_kind["Secret"][name]
+            return set(s.get("data", {})) | set(s.get("stringData", {}))
+        return EXTERNAL_SECRETS.get(name)
+
     for w in workloads:
         name = f"{w['kind']}/{w['metadata']['name']}"
         tmpl_labels = w["spec"]["template"]["metadata"].get("labels", {})
-        sel = w["spec"]["selector"]["matchLabels"]
-        if any(tmpl_labels.get(k) != v for k, v in sel.items()):
+        # A Job's selector is generated (it names the Job's controller-uid).
+        sel = w["spec"].get("selector", {}).get("matchLabels")
+        if sel is None and w["kind"] != "Job":
+            error(f"{name}: no selector")
+        if any(tmpl_labels.get(k) != v for k, v in (sel or {}).items()):
             error(f"{name}: selector {sel} does not match its template labels")
         spec = pod_spec(w)
         sc = spec.get("securityContext", {})
@@ -117,6 +154,15 @@ def check_semantics(objs):
             claim = v.get("persistentVolumeClaim", {}).get("claimName")
             if claim and claim not in by_kind.get("PersistentVolumeClaim", {}):
                 error(f"{name}: PVC {claim} is not rendered")
+            for kind, ref, keys_of in (("configMap", "name", configmap_keys), ("secret", "secretName", secret_keys)):
+                if kind in v:
+                    keys = keys_of(v[kind][ref])
+                    if keys is None:
+                        error(f"{name}: volume {v['name']} refers to unknown {kind} {v[kind][ref]}")
+                        continue
+                    for item in v[kind].get("items", []):
+                        if item["key"] not in keys:
+                            error(f"{name}: volume {v['name']} refers to missing key {v[kind][ref]}/{item['key']}")
         for c in containers(w):
             ports = {p.get("name"): p["containerPort"] for p in c.get("ports", [])}
             numbers = set(ports.values())
@@ -128,7 +174,9 @@ def check_semantics(objs):
             for probe_name in ("startupProbe", "readinessProbe", "livenessProbe"):
                 p = c.get(probe_name)
                 if p is None:
-                    if probe_name != "startupProbe":
+                    # A Job's pod runs to completion: nothing routes to it, and the worker has
+                    # no endpoint to probe (it exits when the learner refuses it).
+                    if probe_name != "startupProbe" and w["kind"] in LONG_RUNNING:
                         error(f"{name}/{c['name']}: no {probe_name}")
                     continue
                 for kind in ("grpc", "httpGet", "tcpSocket"):
@@ -142,16 +190,18 @@ def check_semantics(objs):
                 ref = e.get("valueFrom", {})
                 if "configMapKeyRef" in ref:
                     r = ref["configMapKeyRef"]
-                    cm = by_kind.get("ConfigMap", {}).get(r["name"])
-                    if cm is None or r["key"] not in cm.get("data", {}):
+                    if r["key"] not in (configmap_keys(r["name"]) or ()):
                         error(f"{name}: env {e['name']} refers to missing ConfigMap key {r['name']}/{r['key']}")
                 if "secretKeyRef" in ref:
                     r = ref["secretKeyRef"]
-                    if r["name"] not in by_kind.get("Secret", {}) and r["name"] not in EXTERNAL_SECRETS:
+                    keys = secret_keys(r["name"])
+                    if keys is None:
                         error(f"{name}: env {e['name']} refers to unknown Secret {r['name']}")
+                    elif r["key"] not in keys:
+                        error(f"{name}: env {e['name']} refers to missing Secret key {r['name']}/{r['key']}")
             for ef in c.get("envFrom", []):
                 r = ef.get("configMapRef")
-                if r and r["name"] not in by_kind.get("ConfigMap", {}):
+                if r and configmap_keys(r["name"]) is None:
                     error(f"{name}: envFrom refers to missing ConfigMap {r['name']}")
 
     for svc in by_kind.get("Service", {}).values():
@@ -185,47 +235,213 @@ def check_semantics(objs):
     if learner is None or learner["spec"].get("strategy", {}).get("type") != "Recreate":
         error("the learner Deployment must use the Recreate strategy (one writer on a RWO volume)")
 
+    for job in by_kind.get("Job", {}).values():
+        check_sweep_job(job, by_kind, sims)
+
+
+def flag_values(args, flag):
+    """The values of `--flag V` and `--flag=V` in an argument list."""
+    out = []
+    for i, a in enumerate(args):
+        if a == flag and i + 1 < len(args):
+            out.append(args[i + 1])
+        elif a.startswith(flag + "="):
+            out.append(a[len(flag) + 1:])
+    return out
+
+
+def check_sweep_job(job, by_kind, sims):
+    """A sweep's workers: one `gyro-server train --sweep FILE` per index (see sweep/job.yaml)."""
+    name = f"Job/{job['metadata']['name']}"
+    spec = job["spec"]
+    pod = spec["template"]["spec"]
+    if spec.get("completionMode") != "Indexed":
+        error(f"{name}: completionMode must be Indexed (index I trains run I)")
+    if pod.get("restartPolicy") != "Never":
+        error(f"{name}: restartPolicy must be Never (podFailurePolicy needs it; a retry is a new pod)")
+    if "backoffLimitPerIndex" not in spec:
+        error(f"{name}: no backoffLimitPerIndex (one failing run would use up the Job's backoffLimit)")
+    if spec.get("parallelism", 1) > spec.get("completions", 1):
+        error(f"{name}: parallelism {spec.get('parallelism')} > completions {spec.get('completions')}")
+    names = {c["name"] for c in pod["containers"]}
+    for rule in spec.get("podFailurePolicy", {}).get("rules", []):
+        c = rule.get("onExitCodes", {}).get("containerName")
+        if c and c not in names:
+            error(f"{name}: podFailurePolicy names unknown container {c}")
+    volumes = {v["name"]: v for v in pod.get("volumes", [])}
+    claims = by_kind.get("PersistentVolumeClaim", {})
+    for c in pod["containers"]:
+        args = c.get("command", []) + c.get("args", [])
+        if not args or args[0] != "train" or not flag_values(args, "--sweep"):
+            error(f"{name}/{c['name']}: not `train --sweep FILE …`: {args}")
+            continue
+        env = {e["name"]: e for e in c.get("env", [])}
+        declared = set(env)
+        for ef in c.get("envFrom", []):
+            r = ef.get("configMapRef")
+            if r:
+                cm = by_kind.get("ConfigMap", {}).get(r["name"], {})
+                declared |= {ef.get("prefix", "") + k for k in cm.get("data", {})}
+        for a in args:
+            for var in re.findall(r"\$\(([A-Za-z_][A-Za-z0-9_]*)\)", a):
+                if var not in declared:
+                    error(f"{name}/{c['name']}: argument {a!r} uses undeclared variable {var} "
+                          "(Kubernetes would pass it on literally)")
+        index = env.get("JOB_COMPLETION_INDEX", {}).get("valueFrom", {}).get("fieldRef", {}).get("fieldPath")
+        if index is not None and index != "metadata.annotations['batch.kubernetes.io/job-completion-index']":
+            error(f"{name}/{c['name']}: JOB_COMPLETION_INDEX is not the pod's completion index")
+        for var in ("GYRO_SWEEP_ID", "GYRO_TOKEN"):
+            if var not in declared and not flag_values(args, "--" + var[5:].lower().replace("_", "-")):
+                error(f"{name}/{c['name']}: no {var} (nor its flag)")
+
+        def mount_of(path):
+            """The volume mount holding `path` (the longest mountPath that is a prefix)."""
+            best = None
+            for m in c.get("volumeMounts", []):
+                mp = m["mountPath"].rstrip("/")
+                if (path == mp or path.startswith(mp + "/")) and (best is None or len(mp) > len(best["mountPath"])):
+                    best = m
+            return best
+
+        # The sweep file: a key of gyro-sweep (the file the sweep was started from).
+        sweep = flag_values(args, "--sweep")[0]
+        m = mount_of(sweep)
+        cm = volumes.get(m["name"], {}).get("configMap") if m else None
+        rel = sweep[len(m["mountPath"].rstrip("/")) + 1:] if m else None
+        if cm is None or not any(i["path"] == rel for i in cm.get("items", [])):
+            error(f"{name}/{c['name']}: --sweep {sweep} is not a file of a mounted ConfigMap's items")
+        # The run directories: per sweep and index, on a ReadWriteMany claim.
+        outs = flag_values(args, "--out")
+        if not outs or "$(JOB_COMPLETION_INDEX)" not in outs[0] or "$(GYRO_SWEEP_ID)" not in outs[0]:
+            error(f"{name}/{c['name']}: --out must name the sweep and the index "
+                  "(/work/$(GYRO_SWEEP_ID)/$(JOB_COMPLETION_INDEX)), not {outs}")
+        else:
+            m = mount_of(outs[0])
+            claim = volumes.get(m["name"], {}).get("persistentVolumeClaim", {}).get("claimName") if m else None
+            if claim is None or m.get("readOnly"):
+                error(f"{name}/{c['name']}: --out {outs[0]} is not on a writable PVC mount")
+            elif claim in claims and "ReadWriteMany" not in claims[claim]["spec"].get("accessModes", []):
+                error(f"{name}/{c['name']}: claim {claim} is not ReadWriteMany: a retried index on "
+                      "another node could not resume from its checkpoint")
+        # The learner: a rendered Service's gRPC port.
+        urls = flag_values(args, "--learner") or [env.get("GYRO_LEARNER_URL", {}).get("value", "")]
+        u = urllib.parse.urlsplit(urls[0])
+        svc = by_kind.get("Service", {}).get(u.hostname or "")
+        port = next((p for p in svc["spec"]["ports"] if p["port"] == u.port), None) if svc else None
+        if svc is None or port is None or port.get("name") != "grpc":
+            error(f"{name}/{c['name']}: learner URL {urls[0]!r} is not the gRPC port of a rendered Service")
+        # The sims: the same list as the learner's.
+        if flag_values(args, "--sim") != sims:
+            error(f"{name}/{c['name']}: --sim {flag_values(args, '--sim')} is not GYRO_SIMS {sims}")
+
+
+def collect(fn, *args):
+    """The errors fn reports, without printing them or keeping them."""
+    global errors, error
+    saved, saved_error = errors, error
+    errors = []
+    error = errors.append
+    try:
+        fn(*args)
+        return errors
+    finally:
+        errors, error = saved, saved_error
+
 
 def main():
     sys.stdout.reconfigure(line_buffering=True)
-    objs = own_render(HERE)
-    print(f"rendered {len(objs)} objects with validate.py's renderer: "
-          + ", ".join(f"{k}/{n}" for k, _, n in map(key, objs)))
-    tool, tool_objs = tool_render(HERE)
-    if tool:
-        a = {key(o): o for o in objs}
-        b = {key(o): o for o in tool_objs}
-        if a != b:
-            for k in sorted(set(a) | set(b)):
-                if a.get(k) != b.get(k):
-                    error(f"{tool} and validate.py render {k} differently")
+    latest = kubernetes_validate.utils.latest_version()
+    all_objs = []
+    renderings = []
+    for directory, label, oldest in KUSTOMIZATIONS:
+        objs = own_render(directory)
+        renderings.append((label, objs, oldest))
+        all_objs.extend(objs)
+        print(f"{label}: rendered {len(objs)} objects with validate.py's renderer: "
+              + ", ".join(f"{k}/{n}" for k, _, n in map(key, objs)))
+        tool, tool_objs = tool_render(directory)
+        if tool:
+            a = {key(o): o for o in objs}
+            b = {key(o): o for o in tool_objs}
+            if a != b:
+                for k in sorted(set(a) | set(b)):
+                    if a.get(k) != b.get(k):
+                        error(f"{label}: {tool} and validate.py render {k} differently")
+            else:
+                print(f"{label}: {tool} renders the same {len(b)} objects")
         else:
-            print(f"{tool} renders the same {len(b)} objects")
-    else:
-        print("no kubectl or kustomize binary: validated validate.py's rendering only")
+            print(f"{label}: no kubectl or kustomize binary: validated validate.py's rendering only")
 
-    versions = ["1.27.0", kubernetes_validate.utils.latest_version()]
-    for v in versions:
-        for o in objs:
-            try:
-                kubernetes_validate.validate(o, v, strict=True)
-            except kubernetes_validate.ValidationError as e:
-                error(f"{key(o)} fails the Kubernetes {v} schema: {e.message} at {list(e.path)}")
-            except kubernetes_validate.SchemaNotFoundError as e:
-                error(f"{key(o)}: no schema for Kubernetes {v}: {e}")
-        print(f"schema (strict, Kubernetes {v}): {len(objs)} objects checked")
+        for v in [oldest, latest]:
+            for o in objs:
+                try:
+                    kubernetes_validate.validate(o, v, strict=True)
+                except kubernetes_validate.ValidationError as e:
+                    error(f"{key(o)} fails the Kubernetes {v} schema: {e.message} at {list(e.path)}")
+                except kubernetes_validate.SchemaNotFoundError as e:
+                    error(f"{key(o)}: no schema for Kubernetes {v}: {e}")
+            print(f"{label}: schema (strict, Kubernetes {v}): {len(objs)} objects checked")
 
-    check_semantics(objs)
-    print("references, ports, probes, selectors, GYRO_SIMS vs the StatefulSet: checked")
+    duplicates = {k for k in map(key, all_objs) if [*map(key, all_objs)].count(k) > 1}
+    if duplicates:
+        error(f"objects rendered by both kustomizations: {sorted(duplicates)}")
+    check_semantics(all_objs)
+    print("references (rendered or documented user-created), ports, probes, selectors, "
+          "GYRO_SIMS vs the StatefulSet, the sweep Job: checked")
 
     # The validator must reject a broken manifest.
-    broken = copy.deepcopy(next(o for o in objs if o["kind"] == "StatefulSet"))
+    broken = copy.deepcopy(next(o for o in all_objs if o["kind"] == "StatefulSet"))
     broken["spec"]["template"]["spec"]["containers"][0]["readinessProbe"]["grpcc"] = {"port": 1}
     try:
-        kubernetes_validate.validate(broken, versions[0], strict=True)
+        kubernetes_validate.validate(broken, KUSTOMIZATIONS[0][2], strict=True)
         error("strict validation accepted an unknown field (readinessProbe.grpcc)")
     except kubernetes_validate.ValidationError:
         print("self-test: an unknown field is rejected")
+    # The sweep Job's floor is real: 1.27 has no per-index backoff, and that is all it lacks.
+    job = next(o for o in all_objs if o["kind"] == "Job")
+    old = KUSTOMIZATIONS[0][2]
+    without = copy.deepcopy(job)
+    del without["spec"]["backoffLimitPerIndex"]
+    try:
+        kubernetes_validate.validate(without, old, strict=True)
+        try:
+            kubernetes_validate.validate(job, old, strict=True)
+            error(f"the sweep Job passes the Kubernetes {old} schema: is its floor {KUSTOMIZATIONS[1][2]} still right?")
+        except kubernetes_validate.ValidationError:
+            print(f"self-test: Kubernetes {old}'s schema rejects the sweep Job for backoffLimitPerIndex "
+                  f"alone: it needs {KUSTOMIZATIONS[1][2]}")
+    except kubernetes_validate.ValidationError as e:
+        error(f"the sweep Job without backoffLimitPerIndex fails the Kubernetes {old} schema "
+              f"(deploy/README.md says it then works there): {e.message} at {list(e.path)}")
+    # The sweep Job's checks catch what they are there for.
+    others = [o for o in all_objs if o is not job]
+
+    def mutated(f):
+        j = copy.deepcopy(job)
+        f(j["spec"]["template"]["spec"]["containers"][0])
+        return others + [j]
+
+    def drop_sim(c):
+        i = c["args"].index("--sim")
+        del c["args"][i:i + 2]
+
+    def undeclared(c):
+        c["args"][c["args"].index("--out") + 1] = "/work/$(GYRO_SWEEP)/$(JOB_COMPLETION_INDEX)"
+
+    def no_index(c):
+        c["args"][c["args"].index("--out") + 1] = "/work/$(GYRO_SWEEP_ID)"
+
+    def wrong_token(c):
+        next(e for e in c["env"] if e["name"] == "GYRO_TOKEN")["valueFrom"]["secretKeyRef"]["key"] = "tokn"
+
+    for what, f in (("a --sim list that is not GYRO_SIMS", drop_sim),
+                    ("an undeclared $(VAR)", undeclared),
+                    ("--out without the index", no_index),
+                    ("a missing Secret key", wrong_token)):
+        if not collect(check_semantics, mutated(f)):
+            error(f"self-test: the checks accept a sweep Job with {what}")
+    print("self-test: sweep Jobs with another --sim list, an undeclared $(VAR), --out without "
+          "the index, a missing Secret key are rejected")
 
     if errors:
         print(f"deploy/k8s: {len(errors)} problem(s)")
