@@ -1,19 +1,31 @@
 //! The dashboard in a real browser: headless Chromium (Debian's `chromium` and
 //! `chromium-driver`), driven over WebDriver by `fantoccini`, loads the page of a real
-//! `gyro-server learner` on loopback, starts a run with the page's own form, sees it in the runs
-//! table, sees the loss chart gain points while the run trains, and stops it with the Stop button.
+//! `gyro-server learner` on loopback.
+//!
+//! - Runs: starts a run with the page's own form, sees it in the runs table, sees the loss chart
+//!   gain points while the run trains, and stops it with the Stop button.
+//! - Sweeps: composes a small sweep (2 algorithms × 2 seeds, a few hundred tiny offline updates)
+//!   with the New sweep form, sees a 400 that names the bad entry, starts it, sees it in the
+//!   sweeps list, opens it, waits until it has finished and the comparison table's cells are
+//!   filled, sees the mean ± std band chart and the overlay of the runs' raw curves draw points,
+//!   and saves a screenshot of the sweep page (`dashboard-sweep.png`, beside `dashboard-run.png`,
+//!   in `GYRO_SCREENSHOT_DIR`, else `CARGO_TARGET_DIR`, else the workspace's `target/`).
 //!
 //! Policy when no browser is installed: with `GYRO_REQUIRE_BROWSER=1` (as `.ci/run` sets, after
-//! installing both packages) the test fails; otherwise it prints a loud SKIPPED notice and
-//! passes, so a developer machine without Chromium can still run `cargo test`. `CHROMEDRIVER` and
-//! `CHROMIUM` override where the two programs are looked for (default: on `PATH`).
+//! installing both packages) the tests fail; otherwise they print a loud SKIPPED notice and
+//! pass, so a developer machine without Chromium can still run `cargo test`. `CHROMEDRIVER` and
+//! `CHROMIUM` override where the two programs are looked for (default: on `PATH`). The two tests
+//! take turns (one browser and one learner at a time).
 //!
-//! The page exposes what the test reads as data attributes: each chart's `<canvas>` has
+//! The page exposes what the tests read as data attributes: each chart's `<canvas>` has
 //! `data-points` (points drawn) and `data-draws`; each run row has `data-id`, `data-status` and
-//! `data-step`.
+//! `data-step`; each sweep row `data-id` and `data-status`; the open sweep's pane `data-id` and
+//! `data-status`; its comparison table `data-methods` and `data-rows` (methods whose success cell
+//! is filled), each row `data-metric` and each cell `data-method`.
 
 use std::net::TcpStream;
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use fantoccini::{Client, ClientBuilder, Locator};
@@ -76,15 +88,56 @@ async fn number(c: &Client, css: &str, name: &str) -> Option<u64> {
 }
 
 async fn set_field(c: &Client, name: &str, value: &str) {
+    set_input(c, &format!("#new-run [name={name}]"), value).await;
+}
+
+async fn set_input(c: &Client, css: &str, value: &str) {
     let field = c
-        .find(Locator::Css(&format!("#new-run [name={name}]")))
+        .find(Locator::Css(css))
         .await
-        .unwrap_or_else(|e| panic!("the form has a `{name}` field: {e}"));
+        .unwrap_or_else(|e| panic!("the page has `{css}`: {e}"));
     field.clear().await.unwrap();
     field.send_keys(value).await.unwrap();
 }
 
-async fn drive(c: &Client, url: &str) {
+async fn click(c: &Client, css: &str) {
+    c.find(Locator::Css(css))
+        .await
+        .unwrap_or_else(|e| panic!("the page has `{css}`: {e}"))
+        .click()
+        .await
+        .unwrap_or_else(|e| panic!("`{css}` takes a click: {e}"));
+}
+
+/// Where screenshots go: `GYRO_SCREENSHOT_DIR`, else `CARGO_TARGET_DIR`, else `target/`.
+fn screenshot_dir() -> PathBuf {
+    let workspace = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let dir = std::env::var_os("GYRO_SCREENSHOT_DIR")
+        .or_else(|| std::env::var_os("CARGO_TARGET_DIR"))
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("target"));
+    if dir.is_absolute() {
+        dir
+    } else {
+        workspace.join(dir)
+    }
+}
+
+async fn screenshot(c: &Client, name: &str) {
+    match c.screenshot().await {
+        Ok(png) => {
+            let dir = screenshot_dir();
+            let path = dir.join(name);
+            match std::fs::create_dir_all(&dir).and_then(|()| std::fs::write(&path, png)) {
+                Ok(()) => eprintln!("screenshot: {}", path.display()),
+                Err(e) => eprintln!("screenshot {} not saved: {e}", path.display()),
+            }
+        }
+        Err(e) => eprintln!("no screenshot: {e}"),
+    }
+}
+
+async fn connected(c: &Client, url: &str) {
     c.goto(url).await.expect("the dashboard loads");
     assert_eq!(c.title().await.unwrap(), "gyro · learner");
     eventually(
@@ -102,6 +155,10 @@ async fn drive(c: &Client, url: &str) {
         },
     )
     .await;
+}
+
+async fn drive_run(c: &Client, url: &str) {
+    connected(c, url).await;
     let empty = c.find(Locator::Id("no-runs")).await.unwrap();
     assert!(empty.is_displayed().await.unwrap(), "no runs yet");
 
@@ -193,12 +250,7 @@ async fn drive(c: &Client, url: &str) {
     )
     .await;
 
-    if let Ok(png) = c.screenshot().await {
-        let path = std::env::temp_dir().join("gyro-dashboard-browser-test.png");
-        if std::fs::write(&path, png).is_ok() {
-            eprintln!("screenshot: {}", path.display());
-        }
-    }
+    screenshot(c, "dashboard-run.png").await;
 
     // Stop it from the page.
     c.find(Locator::Id("stop"))
@@ -216,8 +268,243 @@ async fn drive(c: &Client, url: &str) {
     assert_eq!(end, "stopped", "stopped before its 50 000 updates");
 }
 
-#[test]
-fn dashboard_shows_the_run_and_its_chart_updates_in_headless_chromium() {
+async fn drive_sweep(c: &Client, url: &str) {
+    connected(c, url).await;
+    click(c, "#tab-sweeps").await;
+    eventually(Duration::from_secs(20), "the empty sweeps list", || async {
+        let note = c.find(Locator::Id("no-sweeps")).await.ok()?;
+        note.is_displayed().await.ok()?.then_some(())
+    })
+    .await;
+
+    // Compose 2 algorithms × 2 seeds with the form; the algorithm picker is the registry.
+    eventually(
+        Duration::from_secs(20),
+        "the sweep form's algorithm picker",
+        || async {
+            c.find(Locator::Css("#sweep-algos input[name=algos][value=trqam]"))
+                .await
+                .ok()
+                .map(|_| ())
+        },
+    )
+    .await;
+    for algo in ["bc", "trqam"] {
+        let css = format!("#sweep-algos input[name=algos][value={algo}]");
+        let checkbox = c.find(Locator::Css(&css)).await.unwrap();
+        if !checkbox.is_selected().await.unwrap() {
+            checkbox.click().await.unwrap();
+        }
+    }
+    let form = "#new-sweep";
+    set_input(c, &format!("{form} [name=name]"), "browser-smoke").await;
+    set_input(c, &format!("{form} [name=seeds]"), "0,1").await;
+    click(c, &format!("{form} [name=dataset] option[value=fl-noisy]")).await;
+    set_input(c, &format!("{form} [name=offline_steps]"), "200").await;
+    set_input(c, &format!("{form} [name=online_steps]"), "0").await;
+    set_input(
+        c,
+        &format!("{form} [name=settings]"),
+        "dataset_episodes=200 hidden=16x2 eval_every=100 eval_trials=10 final_eval_trials=20 \
+         log_every=20",
+    )
+    .await;
+    let trqam_own = "#sweep-algos input.algo-settings[data-algo=trqam]";
+    // A setting trqam does not have: the server refuses the sweep, naming the entry.
+    set_input(c, trqam_own, "critic_hidden=16x2 no_such_setting=1").await;
+    click(c, "#sweep-submit").await;
+    let refusal = eventually(Duration::from_secs(20), "the sweep's refusal", || async {
+        let class = attr(c, "#new-sweep-msg", "class").await?;
+        let msg = text(c, "#new-sweep-msg").await?;
+        (class.contains("err") && !msg.is_empty()).then_some(msg)
+    })
+    .await;
+    assert!(
+        refusal.starts_with("400") && refusal.contains("no_such_setting"),
+        "{refusal}"
+    );
+    set_input(c, trqam_own, "critic_hidden=16x2 pretrain_steps=50").await;
+
+    // The composed spec, as the textarea shows it and as it is sent.
+    let composed = c
+        .find(Locator::Id("sweep-json"))
+        .await
+        .unwrap()
+        .prop("value")
+        .await
+        .unwrap()
+        .expect("the spec textarea has a value");
+    let spec: serde_json::Value = serde_json::from_str(&composed)
+        .unwrap_or_else(|e| panic!("the composed spec is JSON ({e}): {composed}"));
+    assert_eq!(spec["name"], "browser-smoke", "{composed}");
+    assert_eq!(
+        spec["grid"]["seed"],
+        serde_json::json!([0, 1]),
+        "{composed}"
+    );
+    assert_eq!(spec["base"]["dataset"], "fl-noisy", "{composed}");
+    assert_eq!(spec["base"]["offline_steps"], 200, "{composed}");
+    assert_eq!(spec["base"]["settings"]["hidden"], "16x2", "{composed}");
+    assert_eq!(
+        spec["runs"],
+        serde_json::json!([{"algo": "bc"}, {"algo": "trqam",
+            "settings": {"critic_hidden": "16x2", "pretrain_steps": 50}}]),
+        "{composed}"
+    );
+    let plan = text(c, "#sweep-plan").await.unwrap_or_default();
+    assert!(plan.contains("4 runs"), "{plan}");
+
+    click(c, "#sweep-submit").await;
+    let started = eventually(Duration::from_secs(20), "the sweep to start", || async {
+        text(c, "#new-sweep-msg")
+            .await
+            .filter(|m| m.starts_with("started "))
+    })
+    .await;
+    let id = eventually(Duration::from_secs(20), "the sweep in the list", || async {
+        attr(c, "#sweeps tr[data-id]", "data-id").await
+    })
+    .await;
+    assert!(
+        started.starts_with(&format!("started {id} · 4 runs")),
+        "{started}"
+    );
+    let row = format!("#sweeps tr[data-id='{id}']");
+    let cells = eventually(Duration::from_secs(20), "the sweep's row text", || async {
+        text(c, &row).await
+    })
+    .await;
+    assert!(cells.contains("browser-smoke"), "{cells}");
+
+    // Open it: the sweep page polls until every run has ended.
+    let t0 = Instant::now();
+    click(c, &row).await;
+    eventually(Duration::from_secs(20), "the sweep page", || async {
+        let pane = c.find(Locator::Id("pane-sweep")).await.ok()?;
+        let shown = pane.is_displayed().await.ok()?;
+        (shown && pane.attr("data-id").await.ok()?? == id).then_some(())
+    })
+    .await;
+    eventually(Duration::from_secs(150), "the sweep to finish", || async {
+        let status = attr(c, "#pane-sweep", "data-status").await?;
+        assert_ne!(status, "stopped", "the sweep was stopped");
+        let filled = number(c, "#sweep-table", "data-rows").await?;
+        (status == "finished" && filled == 2).then_some(())
+    })
+    .await;
+    eprintln!(
+        "sweep {id} finished {:.1} s after opening it",
+        t0.elapsed().as_secs_f64()
+    );
+    let mut success = vec![];
+    for cell in c
+        .find_all(Locator::Css(
+            "#sweep-table tr[data-metric^=success] td[data-method]",
+        ))
+        .await
+        .unwrap()
+    {
+        success.push((
+            cell.attr("data-method").await.unwrap().unwrap_or_default(),
+            cell.text().await.unwrap(),
+        ));
+    }
+    eprintln!("success cells: {success:?}");
+    assert_eq!(success.len(), 2, "{success:?}");
+    for (method, cell) in &success {
+        assert!(
+            cell != "—" && cell.contains(" ± ") && !cell.contains('('),
+            "{method}: {cell}"
+        );
+    }
+    assert!(
+        success.iter().any(|(m, _)| m.starts_with("bc")),
+        "{success:?}"
+    );
+    assert!(
+        success.iter().any(|(m, _)| m.starts_with("trqam")),
+        "{success:?}"
+    );
+    let statuses = c
+        .find_all(Locator::Css("#sweep-runs tr[data-id]"))
+        .await
+        .unwrap();
+    assert_eq!(statuses.len(), 4);
+    for r in statuses {
+        assert_eq!(
+            r.attr("data-status").await.unwrap().as_deref(),
+            Some("finished")
+        );
+    }
+    // The table shows the server's printed cells verbatim (the digits of `gyro-server compare`).
+    let api = c
+        .execute(
+            "return fetch('/api/sweeps/' + arguments[0]).then((r) => r.json());",
+            vec![serde_json::json!(id)],
+        )
+        .await
+        .expect("the sweep from the page's origin");
+    let comparison = &api["comparison"];
+    let methods = comparison["methods"].as_array().expect("methods");
+    assert_eq!(methods.len(), 2, "{comparison}");
+    for row in comparison["rows"].as_array().expect("rows") {
+        let metric = row["metric"].as_str().unwrap();
+        for (method, cell) in methods.iter().zip(row["cells"].as_array().unwrap()) {
+            let label = method["label"].as_str().unwrap();
+            let css = format!("#sweep-table tr[data-metric={metric:?}] td[data-method={label:?}]");
+            let shown = text(c, &css).await;
+            assert_eq!(shown.as_deref(), cell.as_str(), "{metric}, {label}");
+        }
+    }
+    // Mean ± std bands: 2 methods × 2 evaluations (after 100 and 200 updates).
+    let band = eventually(Duration::from_secs(10), "band points", || async {
+        number(c, "#s-success-updates", "data-points")
+            .await
+            .filter(|&n| n >= 4)
+    })
+    .await;
+
+    // Overlay every run's raw curve, then smooth it.
+    click(c, "#ov-all").await;
+    let overlay = eventually(Duration::from_secs(20), "overlay points", || async {
+        number(c, "#s-overlay", "data-points")
+            .await
+            .filter(|&n| n >= 8)
+    })
+    .await;
+    let draws = number(c, "#s-overlay", "data-draws").await.unwrap_or(0);
+    c.execute(
+        "const s = document.getElementById('smoothing'); s.value = '0.6'; \
+         s.dispatchEvent(new Event('input', {bubbles: true}));",
+        vec![],
+    )
+    .await
+    .unwrap();
+    eventually(Duration::from_secs(10), "a smoothed redraw", || async {
+        number(c, "#s-overlay", "data-draws")
+            .await
+            .filter(|&n| n > draws)
+            .map(|_| ())
+    })
+    .await;
+    eprintln!("success band: {band} points; overlay of 4 runs: {overlay} points");
+
+    // The whole sweep page, for people to look at.
+    c.set_window_size(1440, 2200).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    screenshot(c, "dashboard-sweep.png").await;
+}
+
+/// One browser and one learner at a time: the tests take turns.
+static BROWSER: Mutex<()> = Mutex::new(());
+
+enum Scenario {
+    Run,
+    Sweep,
+}
+
+fn in_headless_chromium(scenario: Scenario) {
+    let _turn = BROWSER.lock().unwrap_or_else(|e| e.into_inner());
     let required = std::env::var("GYRO_REQUIRE_BROWSER").is_ok_and(|v| v == "1");
     let driver = find_program("CHROMEDRIVER", &["chromedriver"]);
     let browser = find_program(
@@ -261,12 +548,44 @@ fn dashboard_shows_the_run_and_its_chart_updates_in_headless_chromium() {
             .connect(&webdriver)
             .await
             .expect("a WebDriver session in headless Chromium");
-        let result = tokio::time::timeout(
-            Duration::from_secs(240),
-            drive(&client, &format!("{http}/")),
-        )
-        .await;
+        let url = format!("{http}/");
+        // The scenario runs as its own task so that the browser is closed even when it fails (a
+        // Chromium left running would keep chromedriver's output open, and its reader waiting).
+        let c = client.clone();
+        let scenario = tokio::spawn(async move {
+            let t0 = Instant::now();
+            let name = match scenario {
+                Scenario::Run => {
+                    drive_run(&c, &url).await;
+                    "run"
+                }
+                Scenario::Sweep => {
+                    drive_sweep(&c, &url).await;
+                    "sweep"
+                }
+            };
+            eprintln!(
+                "{name} scenario: {:.1} s in the browser",
+                t0.elapsed().as_secs_f64()
+            );
+        });
+        let result = tokio::time::timeout(Duration::from_secs(240), scenario).await;
         let _ = client.close().await;
-        result.expect("the browser test finished within 240 s");
+        match result {
+            Err(_) => panic!("the browser test did not finish within 240 s"),
+            Ok(Err(e)) if e.is_panic() => std::panic::resume_unwind(e.into_panic()),
+            Ok(Err(e)) => panic!("the browser test's task: {e}"),
+            Ok(Ok(())) => {}
+        }
     });
+}
+
+#[test]
+fn dashboard_shows_the_run_and_its_chart_updates_in_headless_chromium() {
+    in_headless_chromium(Scenario::Run);
+}
+
+#[test]
+fn dashboard_starts_a_sweep_from_its_form_and_compares_its_runs_in_headless_chromium() {
+    in_headless_chromium(Scenario::Sweep);
 }
