@@ -303,13 +303,13 @@ log "sweep $sweep_id started (external; runs $r0 $r1 $r2 $r3); run directories o
 # Bad input: the learner refuses both workers at their claim, and the run does not change.
 rc=0
 bad=$(compose_sweep run --rm -T -e GYRO_TOKEN=not-the-token -e JOB_COMPLETION_INDEX=0 worker-0 2>&1) || rc=$?
-[ "$rc" != 0 ] || fail "a worker with a wrong token exited 0: $bad"
+[ "$rc" = 3 ] || fail "a worker with a wrong token exited $rc (3: refused for good): $bad"
 grep -q "cannot claim run 0 of $sweep_id" <<<"$bad" && grep -qiE "unauthenticated|authentication credentials" <<<"$bad" ||
     fail "a worker with a wrong token did not say UNAUTHENTICATED: $bad"
 log "a worker with a wrong token exits $rc: $(grep -m1 '^error:' <<<"$bad" || tail -1 <<<"$bad")"
 rc=0
 bad=$(compose_sweep run --rm -T -e GYRO_SWEEP_ID=sweep-999 -e JOB_COMPLETION_INDEX=0 worker-0 2>&1) || rc=$?
-[ "$rc" != 0 ] || fail "a worker of an unknown sweep exited 0: $bad"
+[ "$rc" = 3 ] || fail "a worker of an unknown sweep exited $rc (3: refused for good): $bad"
 grep -qiE "not.?found" <<<"$bad" && grep -q 'no sweep `sweep-999`' <<<"$bad" ||
     fail "a worker of an unknown sweep did not say NOT_FOUND: $bad"
 log "a worker of an unknown sweep exits $rc: $(grep -m1 '^error:' <<<"$bad" || tail -1 <<<"$bad")"

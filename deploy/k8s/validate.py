@@ -402,6 +402,9 @@ def main():
     old = KUSTOMIZATIONS[0][2]
     without = copy.deepcopy(job)
     del without["spec"]["backoffLimitPerIndex"]
+    # FailIndex rules come with per-index backoff (1.29) too.
+    rules = without["spec"].get("podFailurePolicy", {}).get("rules", [])
+    without["spec"]["podFailurePolicy"]["rules"] = [r for r in rules if r.get("action") != "FailIndex"]
     try:
         kubernetes_validate.validate(without, old, strict=True)
         try:
@@ -409,9 +412,9 @@ def main():
             error(f"the sweep Job passes the Kubernetes {old} schema: is its floor {KUSTOMIZATIONS[1][2]} still right?")
         except kubernetes_validate.ValidationError:
             print(f"self-test: Kubernetes {old}'s schema rejects the sweep Job for backoffLimitPerIndex "
-                  f"alone: it needs {KUSTOMIZATIONS[1][2]}")
+                  f"and FailIndex alone: it needs {KUSTOMIZATIONS[1][2]}")
     except kubernetes_validate.ValidationError as e:
-        error(f"the sweep Job without backoffLimitPerIndex fails the Kubernetes {old} schema "
+        error(f"the sweep Job without backoffLimitPerIndex and FailIndex fails the Kubernetes {old} schema "
               f"(deploy/README.md says it then works there): {e.message} at {list(e.path)}")
     # The sweep Job's checks catch what they are there for.
     others = [o for o in all_objs if o is not job]

@@ -15,6 +15,7 @@ use std::path::Path;
 use gyro_sim::EvalReport;
 use serde::Serialize;
 
+use crate::run::RunSpec;
 use crate::train::MetricEvent;
 
 /// The metric keys a comparison reads (a service can fetch only these).
@@ -34,9 +35,9 @@ pub struct RunResult {
     pub id: String,
     /// Its method (`RunFile::label`, `Plan::label`): seeds of one method share it.
     pub label: String,
-    /// Its offline data (a preset name or a file; `None`: none). When the compared runs do not
-    /// all share one, methods are told apart by it too (`trqam · mixed`).
-    pub dataset: Option<String>,
+    /// Its spec, when known: runs that share a label but differ in a setting, their dataset or
+    /// their environment are told apart by what differs (`trqam · hidden=256x2`).
+    pub spec: Option<RunSpec>,
     /// The final evaluation; `None` while it trains (or when it failed).
     pub report: Option<EvalReport>,
     /// Its metric events (at least those of [`KEYS`]).
@@ -310,29 +311,13 @@ const ROWS: [(&str, Pick, usize, f64, [&str; 3]); 9] = [
 impl Comparison {
     /// Compares `runs` (grouped by label, methods in label order).
     pub fn build(runs: &[RunResult]) -> Comparison {
-        let datasets: std::collections::BTreeSet<Option<String>> = runs
+        let labels = distinguishing_labels(runs);
+        let relabelled: Vec<RunResult> = runs
             .iter()
-            .map(|r| r.dataset.as_deref().map(dataset_name))
+            .zip(labels)
+            .map(|(r, label)| RunResult { label, ..r.clone() })
             .collect();
-        let relabelled: Vec<RunResult>;
-        let runs = if datasets.len() > 1 {
-            relabelled = runs
-                .iter()
-                .map(|r| RunResult {
-                    label: format!(
-                        "{} · {}",
-                        r.label,
-                        r.dataset
-                            .as_deref()
-                            .map_or("no dataset".into(), dataset_name)
-                    ),
-                    ..r.clone()
-                })
-                .collect();
-            &relabelled[..]
-        } else {
-            runs
-        };
+        let runs = &relabelled[..];
         let mut groups: BTreeMap<&str, Vec<&RunResult>> = BTreeMap::new();
         for r in runs {
             groups.entry(r.label.as_str()).or_default().push(r);
@@ -544,6 +529,66 @@ fn dataset_name(d: &str) -> String {
         .map_or_else(|| d.to_string(), |s| s.to_string_lossy().into_owned())
 }
 
+/// What a spec sets, as (key, value) for telling runs apart: its settings, its dataset and its
+/// environment fields (not its seed, which is what a method averages over).
+fn spec_fields(spec: &RunSpec) -> BTreeMap<String, String> {
+    let mut fields: BTreeMap<String, String> = spec
+        .settings
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    fields.insert(
+        "dataset".into(),
+        spec.dataset.as_deref().map_or("none".into(), dataset_name),
+    );
+    for (k, v) in spec.env.iter().flatten() {
+        let v = v.as_str().map_or_else(|| v.to_string(), str::to_string);
+        fields.insert(format!("env.{k}"), v);
+    }
+    for (k, v) in [("offline_steps", spec.offline_steps), ("online_steps", spec.online_steps)] {
+        fields.insert(k.into(), v.map_or("-".into(), |n| n.to_string()));
+    }
+    fields
+}
+
+/// Each run's method label: its label, and where runs of one label differ in what their specs
+/// set, those fields (`trqam · dataset=mixed hidden=128x2`), so that only seeds are averaged.
+fn distinguishing_labels(runs: &[RunResult]) -> Vec<String> {
+    let mut groups: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
+    for (i, r) in runs.iter().enumerate() {
+        groups.entry(r.label.as_str()).or_default().push(i);
+    }
+    let mut labels: Vec<String> = runs.iter().map(|r| r.label.clone()).collect();
+    for members in groups.values() {
+        let fields: Vec<BTreeMap<String, String>> = members
+            .iter()
+            .filter_map(|&i| runs[i].spec.as_ref().map(spec_fields))
+            .collect();
+        if members.len() < 2 || fields.len() < members.len() {
+            continue;
+        }
+        let keys: std::collections::BTreeSet<&String> = fields.iter().flat_map(|f| f.keys()).collect();
+        let varying: Vec<&String> = keys
+            .into_iter()
+            .filter(|k| {
+                let first = fields[0].get(*k);
+                fields.iter().any(|f| f.get(*k) != first)
+            })
+            .collect();
+        if varying.is_empty() {
+            continue;
+        }
+        for (&i, f) in members.iter().zip(&fields) {
+            let parts: Vec<String> = varying
+                .iter()
+                .map(|k| format!("{k}={}", f.get(*k).map_or("-", String::as_str)))
+                .collect();
+            labels[i] = format!("{} · {}", runs[i].label, parts.join(" "));
+        }
+    }
+    labels
+}
+
 /// Every run that logged `trqam/kl_ema`, against the budget (the last run's `trqam/kl_budget`
 /// that has one); `None` without any.
 fn kl_tracking(runs: &[RunResult]) -> Option<KlTracking> {
@@ -625,7 +670,7 @@ mod tests {
         RunResult {
             id: id.into(),
             label: label.into(),
-            dataset: None,
+            spec: None,
             report: success.map(|s| EvalReport {
                 trials: 10,
                 success_rate: s,
@@ -726,15 +771,24 @@ mod tests {
     }
 
     #[test]
-    fn runs_on_different_datasets_are_different_methods() {
-        let mut a = run("a", "trqam", Some(1.0), &[]);
-        let mut b = run("b", "trqam", Some(0.5), &[]);
-        a.dataset = Some("fl-noisy".into());
-        b.dataset = Some("runs/x/mixed.safetensors".into());
-        let c = Comparison::build(&[a.clone(), b]);
+    fn runs_that_differ_in_more_than_their_seed_are_different_methods() {
+        let spec = |json: &str| Some(serde_json::from_str::<RunSpec>(json).unwrap());
+        let mut runs = vec![
+            run("a", "trqam", Some(1.0), &[]),
+            run("b", "trqam", Some(0.5), &[]),
+            run("c", "trqam", Some(0.7), &[]),
+            run("d", "bc", Some(0.1), &[]),
+        ];
+        runs[0].spec = spec(r#"{"algo":"trqam","dataset":"fl-noisy","seed":0,"settings":{"hidden":"64x2"}}"#);
+        runs[1].spec = spec(r#"{"algo":"trqam","dataset":"runs/x/mixed.safetensors","seed":0,"settings":{"hidden":"64x2"}}"#);
+        runs[2].spec = spec(r#"{"algo":"trqam","dataset":"fl-noisy","seed":1,"settings":{"hidden":"64x2"}}"#);
+        runs[3].spec = spec(r#"{"algo":"bc","dataset":"mixed","seed":0}"#);
+        let c = Comparison::build(&runs);
         let labels: Vec<&str> = c.methods.iter().map(|m| m.label.as_str()).collect();
-        assert_eq!(labels, ["trqam · fl-noisy", "trqam · mixed"]);
-        // One dataset for all: the label alone.
-        assert_eq!(Comparison::build(&[a]).methods[0].label, "trqam");
+        assert_eq!(labels, ["bc", "trqam · dataset=fl-noisy", "trqam · dataset=mixed"]);
+        assert_eq!(c.methods[1].runs, ["a", "c"]);
+        // Seeds alone: the label alone.
+        let same = Comparison::build(&[runs[0].clone(), runs[2].clone()]);
+        assert_eq!(same.methods[0].label, "trqam");
     }
 }

@@ -92,7 +92,12 @@ fn main() -> std::process::ExitCode {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
-            std::process::ExitCode::from(2)
+            // A sweep worker the learner refused for good (see sweep_worker::Refused).
+            if e.downcast_ref::<gyro_server::sweep_worker::Refused>().is_some() {
+                std::process::ExitCode::from(3)
+            } else {
+                std::process::ExitCode::from(2)
+            }
         }
     }
 }

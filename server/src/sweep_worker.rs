@@ -13,6 +13,7 @@
 //! and claims again with its latest checkpoint's step: the learner drops what was measured after
 //! that step, exactly as a local resume does.
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
@@ -36,6 +37,55 @@ pub struct Reporter {
     client: LearnerClient<Channel>,
     token: Option<MetadataValue<tonic::metadata::Ascii>>,
     pub run_id: String,
+}
+
+/// The learner refused the worker for good — no or another token, no such sweep, another sweep
+/// file, the run stopped or ended: retrying the same worker cannot help. `gyro-server` exits with
+/// status 3 on it (2 on other errors), so a Job's pod failure policy can fail the index at once.
+#[derive(Debug)]
+pub struct Refused(pub String);
+
+impl std::fmt::Display for Refused {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for Refused {}
+
+/// The run was already trained and reported (by an earlier try of this index): nothing to do.
+#[derive(Debug)]
+pub struct AlreadyFinished(pub String);
+
+impl std::fmt::Display for AlreadyFinished {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for AlreadyFinished {}
+
+/// Set by SIGTERM or SIGINT: the run ends at its next update (it resumes from its latest
+/// checkpoint when started again), so `docker stop` and pod deletion stop a worker at once.
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    INTERRUPTED.store(true, Ordering::SeqCst);
+}
+
+/// Installs the SIGTERM / SIGINT handler that sets [`interrupted`].
+pub fn stop_on_signals() {
+    let handler = on_signal as extern "C" fn(libc::c_int) as libc::sighandler_t;
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGTERM, handler);
+        libc::signal(libc::SIGINT, handler);
+    }
+}
+
+/// Whether SIGTERM or SIGINT arrived (after [`stop_on_signals`]).
+pub fn interrupted() -> bool {
+    INTERRUPTED.load(Ordering::SeqCst)
 }
 
 /// A status as a person reads it: `Unauthenticated: this server requires …`.
@@ -99,10 +149,19 @@ impl Reporter {
                 request,
             )
             .map_err(|s| {
-                anyhow::anyhow!(
+                let what = format!(
                     "cannot claim run {index} of {sweep_id} at {url}: {}",
                     describe(&s)
-                )
+                );
+                if s.code() == tonic::Code::FailedPrecondition
+                    && s.message().contains("already finished")
+                {
+                    anyhow::Error::new(AlreadyFinished(what))
+                } else if transient(&s) {
+                    anyhow::anyhow!(what)
+                } else {
+                    anyhow::Error::new(Refused(what))
+                }
             })?;
         reporter.run_id = run.id;
         Ok(reporter)

@@ -303,7 +303,7 @@ async fn external_sweeps_are_trained_by_workers_and_bad_input_is_refused() {
         run(Path::new(GYRO_SERVER), &args)
     };
     let e = worker("0", &id, None, &file);
-    assert_ne!(e.code, 0);
+    assert_eq!(e.code, 3, "refused for good: {}", e.stderr);
     assert!(
         e.stderr
             .contains("Unauthenticated: this server requires `Authorization: Bearer"),
@@ -311,7 +311,7 @@ async fn external_sweeps_are_trained_by_workers_and_bad_input_is_refused() {
         e.stderr
     );
     let e = worker("0", "sweep-77", Some(token), &file);
-    assert_ne!(e.code, 0);
+    assert_eq!(e.code, 3, "{}", e.stderr);
     assert!(e.stderr.contains("no sweep `sweep-77`"), "{}", e.stderr);
     let e = worker("9", &id, Some(token), &file);
     assert_ne!(e.code, 0);
@@ -321,7 +321,7 @@ async fn external_sweeps_are_trained_by_workers_and_bad_input_is_refused() {
     let other_file = tmp.path().join("other.json");
     std::fs::write(&other_file, other.to_string()).unwrap();
     let e = worker("0", &id, Some(token), &other_file);
-    assert_ne!(e.code, 0);
+    assert_eq!(e.code, 3, "{}", e.stderr);
     assert!(e.stderr.contains("differs"), "{}", e.stderr);
     let e = client
         .report_metrics(authorized(
@@ -405,10 +405,91 @@ async fn external_sweeps_are_trained_by_workers_and_bad_input_is_refused() {
         .await
         .json();
     assert_eq!(events["events"].as_array().unwrap().len(), 20);
-    // A finished run cannot be claimed again.
+    // A finished run is not trained again: a retried index has nothing to do.
     let e = worker("0", &id, Some(token), &file);
-    assert_ne!(e.code, 0);
-    assert!(e.stderr.contains("already finished"), "{}", e.stderr);
+    assert_eq!(e.code, 0, "{}", e.stderr);
+    assert!(
+        e.stderr.contains("already finished") && e.stderr.contains("nothing to do"),
+        "{}",
+        e.stderr
+    );
+    // A refused worker leaves no run directory behind.
+    assert!(!tmp.path().join("w-0-sweep-77").exists());
+
+    // SIGTERM stops a worker at its next update; the run stays running for the next try, which
+    // resumes it. A stopped sweep refuses its workers for good.
+    let long = tiny_sweep("long", 1_000_000, "external");
+    let long_file = tmp.path().join("long.json");
+    std::fs::write(&long_file, long.to_string()).unwrap();
+    let created = api.post_json("/api/sweeps", Some(token), &long).await;
+    let long_id = created.json()["id"].as_str().unwrap().to_string();
+    let out = tmp.path().join("long-0");
+    let mut child = Command::new(GYRO_SERVER)
+        .args([
+            "train",
+            "--sweep",
+            long_file.to_str().unwrap(),
+            "--index",
+            "0",
+            "--learner",
+            &server.grpc,
+            "--sweep-id",
+            &long_id,
+            "--token",
+            token,
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let s = wait_sweep(&server, &long_id, Duration::from_secs(60), |s| {
+        s["runs"][0]["step"].as_u64().unwrap() >= 100
+    })
+    .await;
+    assert_eq!(s["runs"][0]["status"], "running");
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let status = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        assert!(Instant::now() < deadline, "the worker ignored SIGTERM");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert_eq!(status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("interrupted by a signal"), "{stderr}");
+    assert_eq!(
+        sweep(&server, &long_id).await["runs"][0]["status"],
+        "running"
+    );
+    let stop = api
+        .post(&format!("/api/sweeps/{long_id}/stop"), Some(token), b"")
+        .await;
+    assert_eq!(stop.status, 200, "{}", stop.body);
+    assert_eq!(stop.json()["status"], "stopped", "{}", stop.body);
+    let e = run(
+        Path::new(GYRO_SERVER),
+        &[
+            "train",
+            "--sweep",
+            long_file.to_str().unwrap(),
+            "--index",
+            "0",
+            "--learner",
+            &server.grpc,
+            "--sweep-id",
+            &long_id,
+            "--token",
+            token,
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    );
+    assert_eq!(e.code, 3, "{}", e.stderr);
+    assert!(e.stderr.contains("already stopped"), "{}", e.stderr);
 }
 
 fn authorized<T>(msg: T, token: &str) -> tonic::Request<T> {

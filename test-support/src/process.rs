@@ -170,10 +170,18 @@ impl Process {
         self.join_readers();
     }
 
-    /// Waits until its output is read to the end (it has exited).
+    /// Waits until its output is read to the end (it has exited) — up to 2 s: a grandchild that
+    /// inherited the pipes (chromedriver's Chromium) can keep them open after it is gone, and
+    /// then its readers are left to end on their own instead of hanging the test.
     fn join_readers(&mut self) {
+        let deadline = Instant::now() + Duration::from_secs(2);
+        while self.readers.iter().any(|r| !r.is_finished()) && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(10));
+        }
         for reader in self.readers.drain(..) {
-            let _ = reader.join();
+            if reader.is_finished() {
+                let _ = reader.join();
+            }
         }
     }
 }

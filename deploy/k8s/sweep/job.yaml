@@ -30,6 +30,13 @@ spec:
   backoffLimitPerIndex: 3
   podFailurePolicy:
     rules:
+      # Exit status 3: the learner refused this worker for good (token, unknown sweep, another
+      # sweep file, the run stopped): retrying the index cannot help.
+      - action: FailIndex
+        onExitCodes:
+          containerName: worker
+          operator: In
+          values: [3]
       # A pod evicted, preempted or on a drained node: retry it without using up the index's
       # backoff limit.
       - action: Ignore
@@ -45,7 +52,8 @@ spec:
       # not restart it in place), which claims the run again from its latest checkpoint.
       restartPolicy: Never
       automountServiceAccountToken: false
-      # A killed worker loses at most `checkpoint_every` updates: no graceful shutdown to wait for.
+      # On SIGTERM a worker stops at its next update (the run resumes from its latest checkpoint
+      # at the next try); a killed one loses at most `checkpoint_every` updates.
       terminationGracePeriodSeconds: 10
       securityContext:
         runAsNonRoot: true

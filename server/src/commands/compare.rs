@@ -37,7 +37,7 @@ pub fn read_run(dir: &Path) -> anyhow::Result<RunResult> {
     Ok(RunResult {
         id: dir.display().to_string(),
         label: run.label(),
-        dataset: run.dataset.clone(),
+        spec: run.spec.clone(),
         report: Some(report),
         events,
     })

@@ -26,7 +26,9 @@ use gyro_learner::LearnerError;
 use gyro_sim::EvalReport;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::sweep_worker::{OptionalSink, Reporter};
+use crate::sweep_worker::{
+    interrupted, stop_on_signals, AlreadyFinished, OptionalSink, Refused, Reporter,
+};
 
 #[derive(Args, Debug)]
 #[command(after_help = algorithms_help())]
@@ -57,8 +59,9 @@ pub struct TrainArgs {
     #[arg(long)]
     pub seed: Option<u64>,
     /// Run directory (created; an existing run there is resumed from its latest checkpoint).
-    /// Default: runs/train, or runs/SWEEP/INDEX with --sweep.
-    #[arg(long)]
+    /// Default: runs/train; with --sweep runs/NAME/INDEX, or runs/NAME/SWEEP_ID/INDEX with
+    /// --sweep-id (so two sweeps of one file never share run directories).
+    #[arg(long, env = "GYRO_OUT")]
     pub out: Option<PathBuf>,
     /// Train one run of a sweep file (gyro_learner::run::sweep): run --index of it, its spec
     /// exactly as the sweep expands it (no other spec flags).
@@ -101,8 +104,9 @@ pub struct TrainArgs {
     #[arg(long, value_name = "JSON")]
     pub env: Option<String>,
     /// Run the online phase on remote simulator servers (`gyro-server sim`) instead of in
-    /// process: repeat for several servers; instances are sharded across them, with failover.
-    #[arg(long = "sim", value_name = "URL")]
+    /// process: repeat for several servers, or give a comma-separated list; instances are
+    /// sharded across them, with failover.
+    #[arg(long = "sim", value_name = "URL", env = "GYRO_SIMS", value_delimiter = ',')]
     pub sim: Vec<String>,
     /// With --sim: seconds a step waits for a healthy server before the run fails.
     #[arg(long, default_value_t = 30.0)]
@@ -224,7 +228,7 @@ pub fn train_into(
     let progress_bar = bar.clone();
     let mut progress = move |done: u64, _total: u64| {
         progress_bar.set_position(done);
-        true
+        !interrupted()
     };
     let env = |config: &gyro_sim::EnvConfig, n: usize, seed: u64| {
         if sims.urls.is_empty() {
@@ -308,12 +312,20 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             (spec_of(&args)?, PathBuf::from("runs/train"))
         }
     };
-    let out = args.out.clone().unwrap_or(default_out);
+    let out = match (&args.out, &args.sweep_id) {
+        (Some(out), _) => out.clone(),
+        (None, Some(id)) => match default_out.parent() {
+            Some(sweep_dir) => sweep_dir.join(id).join(default_out.file_name().unwrap_or_default()),
+            None => default_out,
+        },
+        (None, None) => default_out,
+    };
     let plan = run::plan(&spec, &dataset_path).map_err(anyhow::Error::msg)?;
+    let existed = out.exists();
     let run_dir = RunDir::open(&out).with_context(|| format!("cannot create {}", out.display()))?;
     run_dir.keep_metrics_through_resume()?;
-    let mut reporter = match (&args.learner, &args.sweep_id) {
-        (Some(url), Some(sweep_id)) => Some(Reporter::claim(
+    let claimed = match (&args.learner, &args.sweep_id) {
+        (Some(url), Some(sweep_id)) => Reporter::claim(
             url,
             args.token.as_deref(),
             sweep_id,
@@ -321,10 +333,28 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             &plan.spec,
             &args.worker.clone().unwrap_or_else(host_name),
             run_dir.resume_step,
-        )?),
-        (None, None) => None,
+        )
+        .map(Some),
+        (None, None) => Ok(None),
         _ => bail!("--learner and --sweep-id go together"),
     };
+    let mut reporter = match claimed {
+        Ok(r) => r,
+        Err(e) => {
+            if !existed {
+                // Leave nothing behind for a worker that never ran.
+                let _ = std::fs::remove_dir_all(&out);
+            }
+            if let Some(done) = e.downcast_ref::<AlreadyFinished>() {
+                eprintln!("{done}: nothing to do");
+                return Ok(());
+            }
+            return Err(e);
+        }
+    };
+    if reporter.is_some() {
+        stop_on_signals();
+    }
     if let Some(r) = &reporter {
         eprintln!(
             "reporting as {} of {} to {}",
@@ -349,8 +379,14 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             report
         }
         (Ok(report), None) => report,
+        (Err(LearnerError::Cancelled), Some(r)) if interrupted() => {
+            bail!(
+                "{} interrupted by a signal: started again, it resumes from its latest checkpoint",
+                r.run_id
+            )
+        }
         (Err(LearnerError::Cancelled), Some(r)) => {
-            bail!("{} was stopped on the learner", r.run_id)
+            return Err(Refused(format!("{} was stopped on the learner", r.run_id)).into())
         }
         (Err(e), Some(r)) => {
             let message = e.to_string();

@@ -27,7 +27,7 @@ pub struct UpArgs {
     pub duration: f64,
 }
 
-/// The default run: TRQAM on `fl-noisy` data — the budget of `scripts/flow_comparison.sh`
+/// The default run: TRQAM on `fl-noisy` data — the budget of `experiments/flow-comparison.json`
 /// (2 000 BC pretraining updates, 3 000 offline, 25 000 batched online steps of 4 environments;
 /// 64×2 networks), which reaches ≈ 95 % success in 7–8 min on one core here (BENCHMARKS.md), with
 /// frequent metrics and evaluations so the dashboard's curves start filling within a minute.

@@ -239,7 +239,7 @@ impl Manager {
             results.push(RunResult {
                 id: r.id.clone(),
                 label,
-                dataset: r.spec.dataset.clone(),
+                spec: Some(r.spec.clone()),
                 report,
                 events,
             });
