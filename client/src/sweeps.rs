@@ -21,6 +21,13 @@ pub enum SweepsCommand {
     Start(StartArgs),
     /// Show a sweep: its runs and the comparison so far.
     Show { id: String },
+    /// Follow a sweep until every run ended (progress bar; JSON lines with --json), then print
+    /// it with its table; exit 0 when every run finished.
+    Watch {
+        id: String,
+        #[command(flatten)]
+        follow: Follow,
+    },
     /// Stop every run of a sweep that has not ended.
     Stop { id: String },
     /// List every sweep, newest first.
@@ -31,12 +38,23 @@ pub enum SweepsCommand {
 pub struct StartArgs {
     /// The sweep file.
     file: PathBuf,
-    /// Follow the sweep until every run ended, then print its table.
+    /// Follow the sweep until every run ended, then print its table (as `sweeps watch`).
     #[arg(long)]
     watch: bool,
-    /// With --watch: seconds between polls.
+    #[command(flatten)]
+    follow: Follow,
+}
+
+/// How a watch follows a sweep.
+#[derive(Args, Debug)]
+pub struct Follow {
+    /// Seconds between polls.
     #[arg(long, default_value_t = 2.0)]
     poll: f64,
+    /// Keep reconnecting this long (seconds) when the learner goes away (a restart: the sweep's
+    /// runs resume, and the watch goes on).
+    #[arg(long, default_value_t = 120.0)]
+    reconnect_for: f64,
 }
 
 fn counts_json(c: &Option<pb::SweepCounts>) -> Value {
@@ -116,8 +134,15 @@ async fn get(client: &mut Client, id: &str) -> Result<pb::Sweep, Failure> {
     Ok(client.inner.get_sweep(req).await?.into_inner())
 }
 
-/// Polls the sweep until every run ended; prints progress, then the sweep.
-async fn watch(client: &mut Client, id: &str, poll: f64, json: bool) -> Result<(), Failure> {
+/// Polls the sweep until every run ended; prints progress, then the sweep. A learner that goes
+/// away is reconnected to for up to `reconnect_for` seconds.
+async fn watch(
+    client: &mut Client,
+    id: &str,
+    follow: &Follow,
+    json: bool,
+) -> Result<(), Failure> {
+    let (poll, reconnect_for) = (follow.poll, follow.reconnect_for);
     let bar = ProgressBar::hidden();
     if !json {
         bar.set_draw_target(indicatif::ProgressDrawTarget::stderr());
@@ -130,8 +155,32 @@ async fn watch(client: &mut Client, id: &str, poll: f64, json: bool) -> Result<(
     }
     let poll = Duration::try_from_secs_f64(poll.max(0.1)).unwrap_or(Duration::from_secs(2));
     let mut last_counts = Value::Null;
+    let mut down_since: Option<std::time::Instant> = None;
     let sweep = loop {
-        let s = get(client, id).await?;
+        let s = match get(client, id).await {
+            Ok(s) => {
+                down_since = None;
+                s
+            }
+            Err(Failure::Other(e)) => {
+                let since = *down_since.get_or_insert_with(std::time::Instant::now);
+                if since.elapsed().as_secs_f64() > reconnect_for {
+                    bar.abandon();
+                    return Err(Failure::Other(e.context(format!(
+                        "lost the learner for more than {reconnect_for} s"
+                    ))));
+                }
+                if !json {
+                    bar.set_message("learner unreachable, reconnecting…");
+                }
+                tokio::time::sleep(poll).await;
+                if let Ok(c) = Client::connect(&client.url, None).await {
+                    client.inner = c.inner;
+                }
+                continue;
+            }
+            Err(e) => return Err(e),
+        };
         let c = s.counts.unwrap_or_default();
         let ended = c.finished + c.failed + c.stopped;
         if json {
@@ -195,7 +244,7 @@ pub async fn run(client: &mut Client, cmd: &SweepsCommand, json: bool) -> Result
             }
             if a.watch {
                 std::io::stdout().flush().ok();
-                return watch(client, &sweep.id, a.poll, json).await;
+                return watch(client, &sweep.id, &a.follow, json).await;
             }
         }
         SweepsCommand::Show { id } => {
@@ -206,6 +255,7 @@ pub async fn run(client: &mut Client, cmd: &SweepsCommand, json: bool) -> Result
                 print_sweep(&sweep);
             }
         }
+        SweepsCommand::Watch { id, follow } => return watch(client, id, follow, json).await,
         SweepsCommand::Stop { id } => {
             let req = client.request(pb::StopSweepRequest { id: id.clone() });
             let sweep = client.inner.stop_sweep(req).await?.into_inner();
