@@ -136,12 +136,7 @@ async fn get(client: &mut Client, id: &str) -> Result<pb::Sweep, Failure> {
 
 /// Polls the sweep until every run ended; prints progress, then the sweep. A learner that goes
 /// away is reconnected to for up to `reconnect_for` seconds.
-async fn watch(
-    client: &mut Client,
-    id: &str,
-    follow: &Follow,
-    json: bool,
-) -> Result<(), Failure> {
+async fn watch(client: &mut Client, id: &str, follow: &Follow, json: bool) -> Result<(), Failure> {
     let (poll, reconnect_for) = (follow.poll, follow.reconnect_for);
     let bar = ProgressBar::hidden();
     if !json {

@@ -545,7 +545,10 @@ fn spec_fields(spec: &RunSpec) -> BTreeMap<String, String> {
         let v = v.as_str().map_or_else(|| v.to_string(), str::to_string);
         fields.insert(format!("env.{k}"), v);
     }
-    for (k, v) in [("offline_steps", spec.offline_steps), ("online_steps", spec.online_steps)] {
+    for (k, v) in [
+        ("offline_steps", spec.offline_steps),
+        ("online_steps", spec.online_steps),
+    ] {
         fields.insert(k.into(), v.map_or("-".into(), |n| n.to_string()));
     }
     fields
@@ -567,7 +570,8 @@ fn distinguishing_labels(runs: &[RunResult]) -> Vec<String> {
         if members.len() < 2 || fields.len() < members.len() {
             continue;
         }
-        let keys: std::collections::BTreeSet<&String> = fields.iter().flat_map(|f| f.keys()).collect();
+        let keys: std::collections::BTreeSet<&String> =
+            fields.iter().flat_map(|f| f.keys()).collect();
         let varying: Vec<&String> = keys
             .into_iter()
             .filter(|k| {
@@ -779,13 +783,20 @@ mod tests {
             run("c", "trqam", Some(0.7), &[]),
             run("d", "bc", Some(0.1), &[]),
         ];
-        runs[0].spec = spec(r#"{"algo":"trqam","dataset":"fl-noisy","seed":0,"settings":{"hidden":"64x2"}}"#);
-        runs[1].spec = spec(r#"{"algo":"trqam","dataset":"runs/x/mixed.safetensors","seed":0,"settings":{"hidden":"64x2"}}"#);
-        runs[2].spec = spec(r#"{"algo":"trqam","dataset":"fl-noisy","seed":1,"settings":{"hidden":"64x2"}}"#);
+        runs[0].spec =
+            spec(r#"{"algo":"trqam","dataset":"fl-noisy","seed":0,"settings":{"hidden":"64x2"}}"#);
+        runs[1].spec = spec(
+            r#"{"algo":"trqam","dataset":"runs/x/mixed.safetensors","seed":0,"settings":{"hidden":"64x2"}}"#,
+        );
+        runs[2].spec =
+            spec(r#"{"algo":"trqam","dataset":"fl-noisy","seed":1,"settings":{"hidden":"64x2"}}"#);
         runs[3].spec = spec(r#"{"algo":"bc","dataset":"mixed","seed":0}"#);
         let c = Comparison::build(&runs);
         let labels: Vec<&str> = c.methods.iter().map(|m| m.label.as_str()).collect();
-        assert_eq!(labels, ["bc", "trqam · dataset=fl-noisy", "trqam · dataset=mixed"]);
+        assert_eq!(
+            labels,
+            ["bc", "trqam · dataset=fl-noisy", "trqam · dataset=mixed"]
+        );
         assert_eq!(c.methods[1].runs, ["a", "c"]);
         // Seeds alone: the label alone.
         let same = Comparison::build(&[runs[0].clone(), runs[2].clone()]);

@@ -93,7 +93,9 @@ fn main() -> std::process::ExitCode {
         Err(e) => {
             eprintln!("error: {e:#}");
             // A sweep worker the learner refused for good (see sweep_worker::Refused).
-            if e.downcast_ref::<gyro_server::sweep_worker::Refused>().is_some() {
+            if e.downcast_ref::<gyro_server::sweep_worker::Refused>()
+                .is_some()
+            {
                 std::process::ExitCode::from(3)
             } else {
                 std::process::ExitCode::from(2)

@@ -106,7 +106,12 @@ pub struct TrainArgs {
     /// Run the online phase on remote simulator servers (`gyro-server sim`) instead of in
     /// process: repeat for several servers, or give a comma-separated list; instances are
     /// sharded across them, with failover.
-    #[arg(long = "sim", value_name = "URL", env = "GYRO_SIMS", value_delimiter = ',')]
+    #[arg(
+        long = "sim",
+        value_name = "URL",
+        env = "GYRO_SIMS",
+        value_delimiter = ','
+    )]
     pub sim: Vec<String>,
     /// With --sim: seconds a step waits for a healthy server before the run fails.
     #[arg(long, default_value_t = 30.0)]
@@ -315,7 +320,9 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let out = match (&args.out, &args.sweep_id) {
         (Some(out), _) => out.clone(),
         (None, Some(id)) => match default_out.parent() {
-            Some(sweep_dir) => sweep_dir.join(id).join(default_out.file_name().unwrap_or_default()),
+            Some(sweep_dir) => sweep_dir
+                .join(id)
+                .join(default_out.file_name().unwrap_or_default()),
             None => default_out,
         },
         (None, None) => default_out,
