@@ -147,7 +147,7 @@ pub fn learning_curve(path: &std::path::Path, points: &[(f64, f64)], title: &str
     Ok(())
 }
 
-/// Several named series on one chart (learning curves, KL tracking).
+/// Several named series on one chart (learning curves, KL tracking): [`bands`] without spread.
 pub fn curves(
     path: &std::path::Path,
     series: &[(String, Vec<(f64, f64)>)],
@@ -155,48 +155,22 @@ pub fn curves(
     x_desc: &str,
     y_range: std::ops::Range<f64>,
 ) -> Result<()> {
-    let root = SVGBackend::new(path, (900, 500)).into_drawing_area();
-    root.fill(&WHITE)
-        .map_err(|e| invalid(format!("plot: {e}")))?;
-    let x_end = series
+    let lines: Vec<crate::compare::Band> = series
         .iter()
-        .flat_map(|(_, p)| p.iter().map(|q| q.0))
-        .fold(1.0, f64::max);
-    let err = |e: DrawingAreaErrorKind<_>| invalid(format!("plot: {e}"));
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 20))
-        .margin(10)
-        .x_label_area_size(30)
-        .y_label_area_size(50)
-        .build_cartesian_2d(0.0..x_end, y_range)
-        .map_err(err)?;
-    chart
-        .configure_mesh()
-        .x_desc(x_desc)
-        .x_label_formatter(&|x| si(*x))
-        .draw()
-        .map_err(err)?;
-    for (i, (label, points)) in series.iter().enumerate() {
-        let color = Palette99::pick(i).to_rgba();
-        chart
-            .draw_series(LineSeries::new(
-                points.iter().copied(),
-                color.stroke_width(2),
-            ))
-            .map_err(err)?
-            .label(label.as_str())
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
-            });
-    }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .map_err(err)?;
-    root.present().map_err(|e| invalid(format!("plot: {e}")))?;
-    Ok(())
+        .map(|(label, points)| crate::compare::Band {
+            label: label.clone(),
+            points: points
+                .iter()
+                .map(|&(x, y)| crate::compare::BandPoint {
+                    x,
+                    mean: y,
+                    std: 0.0,
+                    n: 1,
+                })
+                .collect(),
+        })
+        .collect();
+    bands(path, &lines, title, x_desc, y_range)
 }
 
 /// Mean ± std bands of several methods on one chart: the mean as a line, mean ± std shaded.
@@ -231,7 +205,7 @@ pub fn bands(
         .map_err(err)?;
     for (i, band) in bands.iter().enumerate() {
         let color = Palette99::pick(i).to_rgba();
-        if band.points.len() > 1 {
+        if band.points.len() > 1 && band.points.iter().any(|p| p.std > 0.0) {
             let upper = band.points.iter().map(|p| (p.x, (p.mean + p.std).min(hi)));
             let lower = band
                 .points

@@ -92,10 +92,11 @@ fn main() -> std::process::ExitCode {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
-            // A sweep worker the learner refused for good (see sweep_worker::Refused).
-            if e.downcast_ref::<gyro_server::sweep_worker::Refused>()
-                .is_some()
-            {
+            // A sweep worker the learner refused for good (see sweep_worker::WorkerEnd).
+            if matches!(
+                e.downcast_ref::<gyro_server::sweep_worker::WorkerEnd>(),
+                Some(gyro_server::sweep_worker::WorkerEnd::Refused(_))
+            ) {
                 std::process::ExitCode::from(3)
             } else {
                 std::process::ExitCode::from(2)

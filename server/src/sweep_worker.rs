@@ -39,31 +39,27 @@ pub struct Reporter {
     pub run_id: String,
 }
 
-/// The learner refused the worker for good — no or another token, no such sweep, another sweep
-/// file, the run stopped or ended: retrying the same worker cannot help. `gyro-server` exits with
-/// status 3 on it (2 on other errors), so a Job's pod failure policy can fail the index at once.
+/// Why a worker ends without training, when retrying cannot change it. `gyro-server` exits with
+/// status 3 on [`WorkerEnd::Refused`] (2 on other errors), so a Job's pod failure policy can fail
+/// the index at once; `train` ends successfully on [`WorkerEnd::AlreadyFinished`].
 #[derive(Debug)]
-pub struct Refused(pub String);
+pub enum WorkerEnd {
+    /// The learner refused the worker for good: no or another token, no such sweep, another
+    /// sweep file, the run stopped or ended otherwise than finished.
+    Refused(String),
+    /// The run was already trained and reported (by an earlier try of this index).
+    AlreadyFinished(String),
+}
 
-impl std::fmt::Display for Refused {
+impl std::fmt::Display for WorkerEnd {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
+        match self {
+            WorkerEnd::Refused(m) | WorkerEnd::AlreadyFinished(m) => f.write_str(m),
+        }
     }
 }
 
-impl std::error::Error for Refused {}
-
-/// The run was already trained and reported (by an earlier try of this index): nothing to do.
-#[derive(Debug)]
-pub struct AlreadyFinished(pub String);
-
-impl std::fmt::Display for AlreadyFinished {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for AlreadyFinished {}
+impl std::error::Error for WorkerEnd {}
 
 /// Set by SIGTERM or SIGINT: the run ends at its next update (it resumes from its latest
 /// checkpoint when started again), so `docker stop` and pod deletion stop a worker at once.
@@ -156,11 +152,11 @@ impl Reporter {
                 if s.code() == tonic::Code::FailedPrecondition
                     && s.message().contains("already finished")
                 {
-                    anyhow::Error::new(AlreadyFinished(what))
+                    anyhow::Error::new(WorkerEnd::AlreadyFinished(what))
                 } else if transient(&s) {
                     anyhow::anyhow!(what)
                 } else {
-                    anyhow::Error::new(Refused(what))
+                    anyhow::Error::new(WorkerEnd::Refused(what))
                 }
             })?;
         reporter.run_id = run.id;

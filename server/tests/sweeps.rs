@@ -424,22 +424,23 @@ async fn external_sweeps_are_trained_by_workers_and_bad_input_is_refused() {
     let created = api.post_json("/api/sweeps", Some(token), &long).await;
     let long_id = created.json()["id"].as_str().unwrap().to_string();
     let out = tmp.path().join("long-0");
+    let long_args = [
+        "train",
+        "--sweep",
+        long_file.to_str().unwrap(),
+        "--index",
+        "0",
+        "--learner",
+        &server.grpc,
+        "--sweep-id",
+        &long_id,
+        "--token",
+        token,
+        "--out",
+        out.to_str().unwrap(),
+    ];
     let mut child = Command::new(GYRO_SERVER)
-        .args([
-            "train",
-            "--sweep",
-            long_file.to_str().unwrap(),
-            "--index",
-            "0",
-            "--learner",
-            &server.grpc,
-            "--sweep-id",
-            &long_id,
-            "--token",
-            token,
-            "--out",
-            out.to_str().unwrap(),
-        ])
+        .args(long_args)
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
@@ -470,24 +471,7 @@ async fn external_sweeps_are_trained_by_workers_and_bad_input_is_refused() {
         .await;
     assert_eq!(stop.status, 200, "{}", stop.body);
     assert_eq!(stop.json()["status"], "stopped", "{}", stop.body);
-    let e = run(
-        Path::new(GYRO_SERVER),
-        &[
-            "train",
-            "--sweep",
-            long_file.to_str().unwrap(),
-            "--index",
-            "0",
-            "--learner",
-            &server.grpc,
-            "--sweep-id",
-            &long_id,
-            "--token",
-            token,
-            "--out",
-            out.to_str().unwrap(),
-        ],
-    );
+    let e = run(Path::new(GYRO_SERVER), &long_args);
     assert_eq!(e.code, 3, "{}", e.stderr);
     assert!(e.stderr.contains("already stopped"), "{}", e.stderr);
 }

@@ -26,9 +26,7 @@ use gyro_learner::LearnerError;
 use gyro_sim::EvalReport;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::sweep_worker::{
-    interrupted, stop_on_signals, AlreadyFinished, OptionalSink, Refused, Reporter,
-};
+use crate::sweep_worker::{interrupted, stop_on_signals, OptionalSink, Reporter, WorkerEnd};
 
 #[derive(Args, Debug)]
 #[command(after_help = algorithms_help())]
@@ -352,7 +350,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
                 // Leave nothing behind for a worker that never ran.
                 let _ = std::fs::remove_dir_all(&out);
             }
-            if let Some(done) = e.downcast_ref::<AlreadyFinished>() {
+            if let Some(done @ WorkerEnd::AlreadyFinished(_)) = e.downcast_ref::<WorkerEnd>() {
                 eprintln!("{done}: nothing to do");
                 return Ok(());
             }
@@ -393,7 +391,9 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             )
         }
         (Err(LearnerError::Cancelled), Some(r)) => {
-            return Err(Refused(format!("{} was stopped on the learner", r.run_id)).into())
+            return Err(
+                WorkerEnd::Refused(format!("{} was stopped on the learner", r.run_id)).into(),
+            )
         }
         (Err(e), Some(r)) => {
             let message = e.to_string();

@@ -272,14 +272,13 @@ async fn start_run(
     headers: HeaderMap,
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Response, HttpError> {
-    let body = body.map_err(body_rejection)?;
-    require_json(&headers, "a run spec")?;
-    if body.iter().all(u8::is_ascii_whitespace) {
-        return Err(HttpError::invalid(
-            r#"the body must be a run spec, e.g. {"algo":"bc","dataset":"fl-noisy","offline_steps":1000}"#,
-        ));
-    }
-    let spec: RunSpec = serde_json::from_slice(&body)
+    let body = spec_body(
+        &headers,
+        body,
+        "a run spec",
+        r#"{"algo":"bc","dataset":"fl-noisy","offline_steps":1000}"#,
+    )?;
+    let spec: RunSpec = serde_json::from_str(&body)
         .map_err(|e| HttpError::invalid(format!("the body is not a valid run spec: {e}")))?;
     let run = blocking(&state, move |m| m.start(&spec)).await?;
     let location = format!("/api/runs/{}", run.row.id);
@@ -289,6 +288,26 @@ async fn start_run(
         Json(run),
     )
         .into_response())
+}
+
+/// The text of a spec's body (`what`, e.g. "a run spec"): 415 unless it is sent as JSON, 400
+/// when it is not UTF-8 or empty (the message shows `example`).
+fn spec_body(
+    headers: &HeaderMap,
+    body: Result<Bytes, BytesRejection>,
+    what: &str,
+    example: &str,
+) -> Result<String, HttpError> {
+    let body = body.map_err(body_rejection)?;
+    require_json(headers, what)?;
+    let text = String::from_utf8(body.to_vec())
+        .map_err(|_| HttpError::invalid("the body is not UTF-8 text"))?;
+    if text.trim().is_empty() {
+        return Err(HttpError::invalid(format!(
+            "the body must be {what}, e.g. {example}"
+        )));
+    }
+    Ok(text)
 }
 
 /// 415 unless the request says its body is JSON.
@@ -323,15 +342,12 @@ async fn start_sweep(
     headers: HeaderMap,
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Response, HttpError> {
-    let body = body.map_err(body_rejection)?;
-    require_json(&headers, "a sweep spec")?;
-    let text = String::from_utf8(body.to_vec())
-        .map_err(|_| HttpError::invalid("the body is not UTF-8 text"))?;
-    if text.trim().is_empty() {
-        return Err(HttpError::invalid(
-            r#"the body must be a sweep spec, e.g. {"name":"s","base":{"algo":"sac","online_steps":1000},"grid":{"seed":[0,1,2]}}"#,
-        ));
-    }
+    let text = spec_body(
+        &headers,
+        body,
+        "a sweep spec",
+        r#"{"name":"s","base":{"algo":"sac","online_steps":1000},"grid":{"seed":[0,1,2]}}"#,
+    )?;
     let sweep = blocking(&state, move |m| m.start_sweep(&text)).await?;
     let location = format!("/api/sweeps/{}", sweep.id);
     Ok((

@@ -122,7 +122,12 @@ pub(super) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 
 /// `run-N` with N a positive integer: anything else is no run (and never becomes a path).
 pub fn valid_id(id: &str) -> bool {
-    id.strip_prefix("run-").is_some_and(|n| {
+    numbered_id(id, "run-")
+}
+
+/// `PREFIXN` with N a positive integer without leading zeros (at most 18 digits).
+pub(super) fn numbered_id(id: &str, prefix: &str) -> bool {
+    id.strip_prefix(prefix).is_some_and(|n| {
         !n.is_empty()
             && n.len() <= 18
             && n.bytes().all(|b| b.is_ascii_digit())

@@ -21,7 +21,7 @@ use gyro_sim::EvalReport;
 use serde::Serialize;
 
 use super::error::ApiError;
-use super::manager::{lock, Manager};
+use super::manager::{lock, numbered_id, Manager};
 use super::spec;
 use super::store::{RunRow, Status, SweepRow};
 use super::views::{Notice, RunView};
@@ -106,12 +106,7 @@ impl SweepView {
 
 /// `sweep-N` with N a positive integer.
 pub fn valid_sweep_id(id: &str) -> bool {
-    id.strip_prefix("sweep-").is_some_and(|n| {
-        !n.is_empty()
-            && n.len() <= 18
-            && n.bytes().all(|b| b.is_ascii_digit())
-            && !n.starts_with('0')
-    })
+    numbered_id(id, "sweep-")
 }
 
 impl Manager {
