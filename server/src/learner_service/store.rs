@@ -139,7 +139,7 @@ pub struct SweepTag {
 pub struct SweepRow {
     pub id: String,
     pub name: String,
-    /// The sweep spec as given (JSON text).
+    /// The sweep spec (JSON text, as parsed: the fields given, defaults left out).
     pub spec: String,
     pub execution: Execution,
     pub created_unix_ms: i64,
