@@ -211,6 +211,15 @@ fn run_row(row: &Row<'_>) -> rusqlite::Result<RunRow> {
     })
 }
 
+/// The run `id` as stored (after a write, on the writing connection).
+fn run_by_id(conn: &Connection, id: &str) -> rusqlite::Result<RunRow> {
+    conn.query_row(
+        &format!("SELECT {RUN_COLUMNS} FROM runs WHERE id = ?1"),
+        [id],
+        run_row,
+    )
+}
+
 fn sweep_row(row: &Row<'_>) -> rusqlite::Result<SweepRow> {
     let execution: String = row.get(3)?;
     Ok(SweepRow {
@@ -304,11 +313,7 @@ impl Store {
              VALUES (?1, ?2, ?3, ?4, ?5, ?5, ?6)",
             params![n, id, spec_json, status.as_str(), now, total_steps as i64],
         )?;
-        let row = tx.query_row(
-            &format!("SELECT {RUN_COLUMNS} FROM runs WHERE id = ?1"),
-            [&id],
-            run_row,
-        )?;
+        let row = run_by_id(&tx, &id)?;
         tx.commit()?;
         Ok(row)
     }
@@ -429,11 +434,7 @@ impl Store {
              WHERE id = ?1",
             params![id, worker, now_ms()],
         )?;
-        Ok(conn.query_row(
-            &format!("SELECT {RUN_COLUMNS} FROM runs WHERE id = ?1"),
-            [id],
-            run_row,
-        )?)
+        Ok(run_by_id(&conn, id)?)
     }
 
     pub fn get(&self, id: &str) -> anyhow::Result<Option<RunRow>> {
@@ -477,11 +478,7 @@ impl Store {
             "UPDATE runs SET status = ?2, error = ?3, updated_ms = ?4 WHERE id = ?1",
             params![id, status.as_str(), error, now_ms()],
         )?;
-        Ok(conn.query_row(
-            &format!("SELECT {RUN_COLUMNS} FROM runs WHERE id = ?1"),
-            [id],
-            run_row,
-        )?)
+        Ok(run_by_id(&conn, id)?)
     }
 
     pub fn set_final_success_rate(&self, id: &str, rate: f64) -> anyhow::Result<()> {
