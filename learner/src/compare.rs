@@ -8,15 +8,27 @@
 //!
 //! Runs still training count in their method (`n`) but have no report yet: a cell then says how
 //! many of the method's runs it averages (`0.95 ± 0.02 (2/3)`); curves use what has been measured.
+//!
+//! Beside the learned methods and the report's reference columns stand **measured classical
+//! baselines** ([`Comparison::classical`], [`Row::classical`]): every controller of
+//! [`gyro_sim::classical`] (fl, pid, fl-i) evaluated on the runs' own protocol — the environment
+//! their final evaluation used, its trial count, the evaluation seed — one set per distinct
+//! protocol. A protocol comes from a run's spec ([`Protocol::of_spec`]) or, exactly, from its
+//! recorded loop configuration ([`Protocol::of_train`], what `gyro-server compare` passes). The
+//! evaluations are deterministic, so each protocol's are computed once per process and cached
+//! ([`classical_reports`]): a sweep's page that is read every few seconds does not re-run them.
 
-use std::collections::BTreeMap;
-use std::path::Path;
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex, OnceLock};
 
-use gyro_sim::EvalReport;
+use gyro_sim::classical::{self, ClassicalReport};
+use gyro_sim::eval::DEFAULT_EVAL_SEED;
+use gyro_sim::{EnvConfig, EvalReport};
 use serde::Serialize;
 
-use crate::run::RunSpec;
-use crate::train::MetricEvent;
+use crate::run::{DataChoice, RunSpec};
+use crate::train::{MetricEvent, TrainConfig};
 
 /// The metric keys a comparison reads (a service can fetch only these).
 pub const KEYS: [&str; 6] = [
@@ -108,8 +120,119 @@ pub struct Row {
     pub values: Vec<(Stat, Option<Stat>)>,
     /// Per method, as printed: `m ± s` or `θ / φ`.
     pub cells: Vec<String>,
+    /// Per measured classical baseline ([`Comparison::classical`], same order), as printed.
+    pub classical: Vec<String>,
     /// The report's TD3 (Table 17), FL (Table 17) and robust TD3 under randomization (Table 19).
     pub reference: [&'static str; 3],
+}
+
+/// What a run's final evaluation was: the protocol its classical baselines are measured on.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Protocol {
+    pub env: EnvConfig,
+    pub trials: usize,
+    pub seed: u64,
+}
+
+impl Protocol {
+    /// Exactly what a run recorded (`run.json`'s `train`): its environment and final trial count,
+    /// on the evaluation seed every run's evaluations use.
+    pub fn of_train(train: &TrainConfig) -> Protocol {
+        Protocol {
+            env: train.env.clone(),
+            trials: train.final_eval_trials,
+            seed: DEFAULT_EVAL_SEED,
+        }
+    }
+
+    /// What a run's spec plans, as the run resolves it: the dataset's environment (a preset's,
+    /// a file's recorded `env_config`, or the nominal model without a dataset) with the spec's
+    /// overrides, and the planned final trial count. Dataset files are named as paths here (the
+    /// service's names under its datasets folder need [`Protocol::of_train`]).
+    pub fn of_spec(spec: &RunSpec) -> Result<Protocol, String> {
+        let plan = crate::run::plan(spec, &|name| Ok(PathBuf::from(name)))?;
+        let base = match &plan.data {
+            DataChoice::None => EnvConfig::default(),
+            DataChoice::Preset(preset) => preset.env.clone(),
+            DataChoice::File(path) => dataset_env(path)?,
+        };
+        Ok(Protocol {
+            env: plan.env_for(&base)?,
+            trials: plan.train.final_eval_trials,
+            seed: DEFAULT_EVAL_SEED,
+        })
+    }
+
+    /// The protocol of a run: from its spec, with the trial count its final report states when
+    /// it has one.
+    fn of_run(run: &RunResult) -> Result<Protocol, String> {
+        let spec = run.spec.as_ref().ok_or("no spec recorded")?;
+        let mut protocol = Protocol::of_spec(spec)?;
+        if let Some(report) = &run.report {
+            protocol.trials = report.trials;
+        }
+        Ok(protocol)
+    }
+}
+
+/// Largest safetensors header read for a dataset's environment.
+const MAX_HEADER_BYTES: u64 = 16 << 20;
+
+/// The `env_config` a dataset file records, read from its safetensors header alone (8 bytes of
+/// little-endian length, then the JSON header with `__metadata__`), not its columns.
+fn dataset_env(path: &Path) -> Result<EnvConfig, String> {
+    use std::io::Read;
+    let what = |e: String| format!("dataset {}: {e}", path.display());
+    let mut file = std::fs::File::open(path).map_err(|e| what(e.to_string()))?;
+    let mut len = [0u8; 8];
+    file.read_exact(&mut len).map_err(|e| what(e.to_string()))?;
+    let len = u64::from_le_bytes(len);
+    if len > MAX_HEADER_BYTES {
+        return Err(what(format!("header of {len} bytes is not plausible")));
+    }
+    let mut header = vec![0u8; len as usize];
+    file.read_exact(&mut header)
+        .map_err(|e| what(e.to_string()))?;
+    let header: serde_json::Value =
+        serde_json::from_slice(&header).map_err(|e| what(format!("header: {e}")))?;
+    let env = header["__metadata__"]["env_config"]
+        .as_str()
+        .ok_or_else(|| what("no env_config in its metadata".into()))?;
+    serde_json::from_str(env).map_err(|e| what(format!("env_config: {e}")))
+}
+
+/// The measured classical baselines of one protocol, computed once per process: the same
+/// protocol always gives the same reports (seeded, deterministic), so a cache is exact.
+/// Bounded: beyond 64 protocols it starts over.
+pub fn classical_reports(protocol: &Protocol) -> Result<Arc<Vec<ClassicalReport>>, String> {
+    static CACHE: OnceLock<Mutex<HashMap<String, Arc<Vec<ClassicalReport>>>>> = OnceLock::new();
+    let key = serde_json::to_string(protocol).map_err(|e| e.to_string())?;
+    let cache = CACHE.get_or_init(Default::default);
+    if let Some(hit) = cache.lock().unwrap_or_else(|e| e.into_inner()).get(&key) {
+        return Ok(hit.clone());
+    }
+    // Evaluated outside the lock: readers of other protocols do not wait on this one.
+    let reports = Arc::new(
+        classical::evaluate_all(&protocol.env, protocol.trials, protocol.seed, 1)
+            .map_err(|e| e.to_string())?,
+    );
+    let mut map = cache.lock().unwrap_or_else(|e| e.into_inner());
+    if map.len() >= 64 {
+        map.clear();
+    }
+    map.insert(key, reports.clone());
+    Ok(reports)
+}
+
+/// One measured classical baseline: a controller of [`gyro_sim::classical`] on one protocol.
+#[derive(Clone, Debug, Serialize)]
+pub struct ClassicalBaseline {
+    /// As the table heads it: `pid (classical)`, and with several protocols what tells them
+    /// apart (`pid (classical) · randomization=report`).
+    pub label: String,
+    pub controller: &'static str,
+    pub protocol: Protocol,
+    pub report: EvalReport,
 }
 
 /// The reference columns' headings, in [`Row::reference`]'s order.
@@ -166,6 +289,10 @@ pub struct Comparison {
     /// The mean of θ's and φ's MAE, against environment steps.
     pub mae_by_env_steps: Vec<Band>,
     pub kl: Option<KlTracking>,
+    /// Measured classical baselines on the runs' protocols (module doc), one set per protocol.
+    pub classical: Vec<ClassicalBaseline>,
+    /// Runs whose protocol is unknown, so that no baseline stands for them: `id: why`.
+    pub classical_missing: Vec<String>,
     /// The table and the per-evaluation tables, as `gyro-server compare` prints them.
     pub markdown: String,
 }
@@ -308,9 +435,93 @@ const ROWS: [(&str, Pick, usize, f64, [&str; 3]); 9] = [
     ),
 ];
 
+/// The printed cell of one report for one row (`θ / φ`, or one number).
+fn report_cell(report: &EvalReport, pick: Pick, digits: usize, scale: f64) -> String {
+    let cell = |v: Option<f64>| v.map_or("—".to_string(), |x| format!("{:.digits$}", scale * x));
+    match pick(report) {
+        (t, None) => cell(t),
+        (t, p) => format!("{} / {}", cell(t), cell(p)),
+    }
+}
+
+/// The measured classical baselines of the distinct protocols among `protocols`, in order of
+/// first appearance, labelled by what tells the protocols apart; and the runs without one.
+fn classical_baselines(
+    runs: &[RunResult],
+    protocols: &[Result<Protocol, String>],
+) -> (Vec<ClassicalBaseline>, Vec<String>) {
+    let mut distinct: Vec<&Protocol> = Vec::new();
+    let mut missing = Vec::new();
+    for (run, protocol) in runs.iter().zip(protocols) {
+        match protocol {
+            Ok(p) if !distinct.contains(&p) => distinct.push(p),
+            Ok(_) => {}
+            Err(why) => missing.push(format!("{}: {why}", run.id)),
+        }
+    }
+    let fields: Vec<BTreeMap<String, String>> = distinct
+        .iter()
+        .map(|p| {
+            let mut f: BTreeMap<String, String> = serde_json::to_value(&p.env)
+                .ok()
+                .and_then(|v| v.as_object().cloned())
+                .unwrap_or_default()
+                .into_iter()
+                .map(|(k, v)| (k, v.as_str().map_or_else(|| v.to_string(), str::to_string)))
+                .collect();
+            f.insert("trials".into(), p.trials.to_string());
+            f.insert("seed".into(), p.seed.to_string());
+            f
+        })
+        .collect();
+    let varying: Vec<&String> = fields.first().map_or(vec![], |first| {
+        first
+            .keys()
+            .filter(|k| fields.iter().any(|f| f.get(*k) != first.get(*k)))
+            .collect()
+    });
+    let mut out = Vec::new();
+    for (protocol, f) in distinct.iter().zip(&fields) {
+        let suffix: Vec<String> = varying
+            .iter()
+            .map(|k| format!("{k}={}", f.get(*k).map_or("-", String::as_str)))
+            .collect();
+        match classical_reports(protocol) {
+            Ok(reports) => {
+                for r in reports.iter() {
+                    let mut label = format!("{} (classical)", r.controller);
+                    if !suffix.is_empty() {
+                        label = format!("{label} · {}", suffix.join(" "));
+                    }
+                    out.push(ClassicalBaseline {
+                        label,
+                        controller: r.controller,
+                        protocol: (*protocol).clone(),
+                        report: r.report.clone(),
+                    });
+                }
+            }
+            Err(why) => missing.push(format!("protocol {}: {why}", suffix.join(" "))),
+        }
+    }
+    (out, missing)
+}
+
 impl Comparison {
-    /// Compares `runs` (grouped by label, methods in label order).
+    /// Compares `runs` (grouped by label, methods in label order), with the classical baselines
+    /// of the protocols their specs give ([`Protocol::of_spec`]).
     pub fn build(runs: &[RunResult]) -> Comparison {
+        let protocols: Vec<Result<Protocol, String>> = runs.iter().map(Protocol::of_run).collect();
+        Comparison::build_with_protocols(runs, &protocols)
+    }
+
+    /// [`Comparison::build`] with each run's protocol given (aligned with `runs`; an `Err` says
+    /// why a run's is unknown), e.g. [`Protocol::of_train`] of what the run recorded.
+    pub fn build_with_protocols(
+        runs: &[RunResult],
+        protocols: &[Result<Protocol, String>],
+    ) -> Comparison {
+        let (classical, classical_missing) = classical_baselines(runs, protocols);
         let labels = distinguishing_labels(runs);
         let relabelled: Vec<RunResult> = runs
             .iter()
@@ -360,6 +571,10 @@ impl Comparison {
                     metric,
                     values,
                     cells,
+                    classical: classical
+                        .iter()
+                        .map(|b| report_cell(&b.report, *pick, *digits, *scale))
+                        .collect(),
                     reference: *reference,
                 }
             })
@@ -391,6 +606,8 @@ impl Comparison {
             success_by_env_steps,
             mae_by_env_steps,
             kl,
+            classical,
+            classical_missing,
             markdown: String::new(),
         };
         c.markdown = c.render_markdown();
@@ -402,22 +619,52 @@ impl Comparison {
         for m in &self.methods {
             md.push_str(&format!(" {} (n={}) |", m.label, m.runs.len()));
         }
+        for b in &self.classical {
+            md.push_str(&format!(" {} |", b.label));
+        }
         for c in REFERENCE_COLUMNS {
             md.push_str(&format!(" {c} |"));
         }
         md.push_str("\n|---|");
-        for _ in &self.methods {
-            md.push_str("---|");
-        }
+        md.push_str(&"---|".repeat(self.methods.len() + self.classical.len()));
         md.push_str("---|---|---|\n");
         for row in &self.rows {
             md.push_str(&format!("| {} |", row.metric));
-            for c in &row.cells {
+            for c in row.cells.iter().chain(&row.classical) {
                 md.push_str(&format!(" {c} |"));
             }
             md.push_str(&format!(
                 " {} | {} | {} |\n",
                 row.reference[0], row.reference[1], row.reference[2]
+            ));
+        }
+        let mut protocols: Vec<&Protocol> = Vec::new();
+        for b in &self.classical {
+            if !protocols.contains(&&b.protocol) {
+                protocols.push(&b.protocol);
+            }
+        }
+        if !protocols.is_empty() {
+            let described: Vec<String> = protocols
+                .iter()
+                .map(|p| {
+                    format!(
+                        "{} trials, seed {:#X}, randomization {}",
+                        p.trials,
+                        p.seed,
+                        p.env.randomization.name()
+                    )
+                })
+                .collect();
+            md.push_str(&format!(
+                "\n(classical) columns: fl, pid and fl-i (`gyro-server baselines`) measured on the runs' own evaluation protocol ({}), not taken from the report.\n",
+                described.join("; ")
+            ));
+        }
+        if !self.classical_missing.is_empty() {
+            md.push_str(&format!(
+                "\nNo classical baselines for: {}.\n",
+                self.classical_missing.join("; ")
             ));
         }
         if !self.success_by_env_steps.is_empty() {
@@ -801,5 +1048,140 @@ mod tests {
         // Seeds alone: the label alone.
         let same = Comparison::build(&[runs[0].clone(), runs[2].clone()]);
         assert_eq!(same.methods[0].label, "trqam");
+    }
+
+    #[test]
+    fn measured_classical_baselines_stand_beside_the_methods_one_set_per_protocol() {
+        let spec = |json: &str| Some(serde_json::from_str::<RunSpec>(json).unwrap());
+        let mut runs = vec![
+            run("a", "bc", Some(0.5), &[]),
+            run("b", "bc", Some(0.7), &[]),
+            run("c", "sac", None, &[]),
+            run("d", "sac", None, &[]),
+        ];
+        // Two seeds of a finished method on the nominal model: their reports say 10 trials.
+        runs[0].spec = spec(r#"{"algo":"bc","dataset":"fl-noisy","seed":0}"#);
+        runs[1].spec = spec(r#"{"algo":"bc","dataset":"fl-noisy","seed":1}"#);
+        // A run still training under `report` randomization: its planned final trial count.
+        runs[2].spec = spec(
+            r#"{"algo":"sac","online_steps":10,"settings":{"final_eval_trials":7},"env":{"randomization":"report"}}"#,
+        );
+        // A run whose protocol cannot be known.
+        runs[3].spec = None;
+        let c = Comparison::build(&runs);
+        let names = classical::names();
+        assert_eq!(c.classical.len(), 2 * names.len());
+        let nominal = EnvConfig::default();
+        let report_env = EnvConfig {
+            randomization: gyro_sim::config::Randomization::Report,
+            ..EnvConfig::default()
+        };
+        for (i, b) in c.classical.iter().enumerate() {
+            let (env, trials, tag) = if i < names.len() {
+                (&nominal, 10, "randomization=none trials=10")
+            } else {
+                (&report_env, 7, "randomization=report trials=7")
+            };
+            let name = names[i % names.len()];
+            assert_eq!(b.controller, name);
+            assert_eq!(b.label, format!("{name} (classical) · {tag}"));
+            assert_eq!(
+                b.protocol,
+                Protocol {
+                    env: env.clone(),
+                    trials,
+                    seed: DEFAULT_EVAL_SEED
+                }
+            );
+            // The protocol's own evaluation, independently of the cache.
+            let mut policy = classical::by_name(name).unwrap();
+            let want = gyro_sim::evaluate(
+                policy.as_mut(),
+                &gyro_sim::EvalOptions {
+                    env: env.clone(),
+                    trials,
+                    ..gyro_sim::EvalOptions::default()
+                },
+            )
+            .unwrap();
+            assert_eq!(b.report, want, "{}", b.label);
+            assert_eq!(
+                c.rows[0].classical[i],
+                format!("{:.1}", 100.0 * want.success_rate)
+            );
+            assert_eq!(
+                c.rows[1].classical[i],
+                format!("{:.3} / {:.3}", want.theta.mae, want.phi.mae)
+            );
+        }
+        assert_eq!(c.classical_missing, ["d: no spec recorded"]);
+        let header = c.markdown.lines().next().unwrap();
+        assert!(
+            header.contains(
+                "| fl (classical) · randomization=none trials=10 | pid (classical) · randomization=none trials=10 |"
+            ),
+            "{header}"
+        );
+        assert!(header.ends_with(&format!("{} |", REFERENCE_COLUMNS[2])));
+        let separator = c.markdown.lines().nth(1).unwrap();
+        assert_eq!(separator.matches("---").count(), 1 + 2 + 6 + 3);
+        assert!(c
+            .markdown
+            .contains("No classical baselines for: d: no spec recorded."));
+        let json = serde_json::to_value(&c).unwrap();
+        assert_eq!(json["classical"].as_array().unwrap().len(), 6);
+        assert_eq!(json["classical"][4]["controller"], "pid");
+        assert_eq!(
+            json["classical"][4]["protocol"]["env"]["randomization"],
+            "report"
+        );
+        assert_eq!(json["rows"][0]["classical"].as_array().unwrap().len(), 6);
+        // One protocol: plain labels. The second build reads the cache: the same reports.
+        let one = Comparison::build(&runs[..2]);
+        let labels: Vec<&str> = one.classical.iter().map(|b| b.label.as_str()).collect();
+        assert_eq!(
+            labels,
+            ["fl (classical)", "pid (classical)", "fl-i (classical)"]
+        );
+        assert!(one.classical_missing.is_empty());
+        let protocol = one.classical[0].protocol.clone();
+        assert!(Arc::ptr_eq(
+            &classical_reports(&protocol).unwrap(),
+            &classical_reports(&protocol).unwrap()
+        ));
+    }
+
+    #[test]
+    fn a_dataset_file_gives_its_recorded_environment() {
+        let dir = std::env::temp_dir().join(format!("gyro-compare-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("tiny.safetensors");
+        let mut preset = crate::datagen::preset("random").unwrap();
+        preset.episodes = 1;
+        preset.parallel = 1;
+        preset.env.randomization = gyro_sim::config::Randomization::OriginalCode;
+        crate::datagen::generate(&preset, |_| true)
+            .unwrap()
+            .save(&path)
+            .unwrap();
+        let spec: RunSpec = serde_json::from_value(serde_json::json!({
+            "algo": "bc",
+            "dataset": path.to_str().unwrap(),
+            "env": {"substeps": 8},
+        }))
+        .unwrap();
+        let p = Protocol::of_spec(&spec).unwrap();
+        assert_eq!(
+            p.env,
+            EnvConfig {
+                substeps: 8,
+                ..preset.env.clone()
+            }
+        );
+        assert_eq!(p.trials, TrainConfig::default().final_eval_trials);
+        std::fs::write(&path, b"not a dataset").unwrap();
+        let err = Protocol::of_spec(&spec).unwrap_err();
+        assert!(err.contains("tiny.safetensors"), "{err}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -131,9 +131,98 @@ fn eval_prints_the_schema_and_the_table() {
 }
 
 #[test]
+fn eval_runs_every_classical_controller_by_name() {
+    for policy in ["pid", "fl-i"] {
+        let v = stdout_json(&gyro(&[
+            "eval",
+            "--policy",
+            policy,
+            "--trials",
+            "20",
+            "--randomization",
+            "report",
+            "--json",
+        ]));
+        assert_eq!(v["trials"], 20, "{policy}");
+        // Both are tuned to hold under `report` randomization, where FL drops to a few %.
+        let success = v["success_rate"].as_f64().unwrap();
+        assert!(success > 0.9, "{policy}: {success}");
+        assert!(v["theta"]["u_variation"].as_f64().unwrap() > 0.0);
+    }
+    let table = gyro(&["eval", "--policy", "pid", "--trials", "5"]);
+    assert_ok(&table);
+    assert!(String::from_utf8(table.stdout)
+        .unwrap()
+        .starts_with("pid · randomization none"));
+    let rollout = stdout_json(&gyro(&[
+        "rollout",
+        "--policy",
+        "fl-i",
+        "--scenario",
+        "step",
+    ]));
+    assert_eq!(rollout["theta"].as_array().unwrap().len(), 441);
+}
+
+#[test]
+fn baselines_evaluates_every_classical_controller_under_three_conditions() {
+    let v = stdout_json(&gyro(&["baselines", "--trials", "20", "--json"]));
+    assert_eq!(v["trials"], 20);
+    assert_eq!(v["seed"], gyro_sim::eval::DEFAULT_EVAL_SEED);
+    let results = v["results"].as_array().unwrap();
+    let pairs: Vec<(&str, &str)> = results
+        .iter()
+        .map(|r| {
+            (
+                r["controller"].as_str().unwrap(),
+                r["condition"].as_str().unwrap(),
+            )
+        })
+        .collect();
+    let mut want = vec![];
+    for condition in ["nominal", "report", "original-code"] {
+        for controller in ["fl", "pid", "fl-i"] {
+            want.push((controller, condition));
+        }
+    }
+    assert_eq!(pairs, want);
+    for r in results {
+        assert_eq!(r["report"]["trials"], 20);
+    }
+    // The same figures as `eval` of one controller under one condition.
+    let eval = stdout_json(&gyro(&[
+        "eval",
+        "--policy",
+        "fl-i",
+        "--trials",
+        "20",
+        "--randomization",
+        "original-code",
+        "--json",
+    ]));
+    assert_eq!(results[8]["report"], eval);
+    let table = gyro(&["baselines", "--trials", "5"]);
+    assert_ok(&table);
+    let text = String::from_utf8(table.stdout).unwrap();
+    assert_eq!(text.lines().filter(|l| l.starts_with("| fl")).count(), 6);
+    assert!(text.contains("| pid | original-code |"), "{text}");
+}
+
+#[test]
 fn bad_input_is_a_clear_error_without_a_panic() {
+    let out = gyro(&["eval", "--policy", "lqr"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("unknown classical controller `lqr` (known: fl, pid, fl-i)"),
+        "{stderr}"
+    );
+    let out = gyro(&["rollout", "--policy", "pid2"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("fl, pid, fl-i"));
     for args in [
         vec!["eval", "--policy", "td4"],
+        vec!["eval", "--policy", "lqr"],
+        vec!["baselines", "--trials", "0"],
         vec!["eval", "--randomization", "reprot"],
         vec!["eval", "--friction", "table4"],
         vec!["eval", "--trials", "0"],

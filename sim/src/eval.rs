@@ -126,6 +126,9 @@ pub fn run_trials(
     env.true_states(&mut states);
     let mut actions = vec![0.0f32; trials * ACT_DIM];
     let policy_name = policy.name();
+    // Every trial is a new episode: a controller with memory must not carry it over from a
+    // previous evaluation (the same object evaluated twice gives the same report).
+    policy.begin_episodes(trials);
     for step in 0..steps {
         policy.act(
             &PolicyInput {

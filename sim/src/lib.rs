@@ -8,12 +8,15 @@
 //! - [`batch`]: the batched, seeded, autoresetting environment ([`BatchEnv`]);
 //! - [`policy`]: the [`Policy`] interface every controller implements, and the feedback-linearization
 //!   controller [`FlController`] (§7);
+//! - [`classical`]: the robust classical baselines (PID per axis, FL with integral action) and the
+//!   registry that names every classical controller;
 //! - [`eval`]: the evaluation protocol and its metrics (§8);
 //! - [`scenario`]: the named scenarios (§10).
 //!
 //! No networking and no machine learning live here.
 
 pub mod batch;
+pub mod classical;
 pub mod config;
 pub mod dynamics;
 pub mod eval;

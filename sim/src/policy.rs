@@ -1,8 +1,10 @@
 //! The controller interface and the feedback-linearization baseline (spec §7).
 //!
-//! Every controller — FL here, learned policies in the learner crate — sees the same input: the
-//! N × 9 observations, and the true states for model-based controllers that need them. Learned
-//! policies must only read the observations.
+//! Every controller — FL here, the robust classical baselines of [`crate::classical`], learned
+//! policies in the learner crate — sees the same input: the N × 9 observations, and the true
+//! states for model-based controllers that need them. Learned policies must only read the
+//! observations. The §7 law's model part is one function, [`linearizing_torques`], which FL and
+//! FL with integral action share.
 
 use serde::{Deserialize, Serialize};
 
@@ -35,6 +37,12 @@ pub trait Policy: Send {
     fn name(&self) -> String;
     /// Writes N × 2 normalized actions (volts / 10) for the N instances of `input`.
     fn act(&mut self, input: &PolicyInput<'_>, actions: &mut [f32]) -> Result<(), SimError>;
+    /// New episodes start in all `instances` (before the first `act` of an evaluation or a
+    /// scenario): controllers with memory (integrators) forget it here. Stateless controllers
+    /// need nothing, hence the default.
+    fn begin_episodes(&mut self, instances: usize) {
+        let _ = instances;
+    }
 }
 
 /// Feedback linearization with a double pole at −σ per axis, on the controller's own model.
@@ -57,28 +65,78 @@ impl Default for FlController {
     }
 }
 
+/// The inertias of a controller's model at the current φ: what the outer loop's desired
+/// accelerations are multiplied by.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ModelInertias {
+    /// M(φ) = J2 − J1 sin²φ (always the physical sign: the controller's model is the true one).
+    pub m_theta: f64,
+    pub j3: f64,
+}
+
+/// The core of the §7 law, shared by every feedback-linearizing controller (FL here, FL with
+/// integral action in [`crate::classical`]): the torques that cancel the model's friction,
+/// Coriolis and gyroscopic terms and add the inertial torques `inertial` returns for the model's
+/// M(φ) and J3 (M(φ)·v_θ and J3·v_φ for desired accelerations v). The outer loop supplies the
+/// inertial part as a closure so that each controller keeps its own arithmetic: FL's torques
+/// are bit for bit those of the formula in §7.
+pub fn linearizing_torques(
+    model: &PhysParams,
+    s: &TrueState,
+    inertial: impl FnOnce(ModelInertias) -> [f64; 2],
+) -> Torques {
+    let p = model;
+    let f = &p.friction;
+    let (sin_phi, cos_phi) = s.phi.sin_cos();
+    let m = p.j2 - p.j1 * sin_phi * sin_phi;
+    let [inertial_theta, inertial_phi] = inertial(ModelInertias {
+        m_theta: m,
+        j3: p.j3,
+    });
+    let gyro = p.j_dx3 * s.omega * cos_phi;
+    let theta = inertial_theta + f.f_vr * s.theta_dot + f.f_cr * crate::dynamics::sgn(s.theta_dot)
+        - p.j1 * (2.0 * sin_phi * cos_phi) * s.theta_dot * s.phi_dot
+        + gyro * s.phi_dot;
+    let phi = inertial_phi
+        + p.j1 * sin_phi * cos_phi * s.theta_dot * s.theta_dot
+        + f.f_vb * s.phi_dot
+        + f.f_cb * crate::dynamics::sgn(s.phi_dot)
+        - gyro * s.theta_dot;
+    Torques { theta, phi }
+}
+
+/// Normalized actions (volts / 10, unsaturated) that produce `t` through the motor chain.
+#[inline]
+pub fn torques_to_actions(t: Torques) -> [f64; 2] {
+    [
+        t.theta / (MAX_VOLTAGE * K_THETA),
+        t.phi / (MAX_VOLTAGE * K_PHI),
+    ]
+}
+
+/// The error every batch controller returns when `actions` is not N × 2 for N states.
+pub(crate) fn check_action_shape(input: &PolicyInput<'_>, actions: &[f32]) -> Result<(), SimError> {
+    if actions.len() != input.states.len() * ACT_DIM {
+        return Err(SimError::ActionShape {
+            expected: input.states.len() * ACT_DIM,
+            got: actions.len(),
+        });
+    }
+    Ok(())
+}
+
 impl FlController {
     /// Torques that make each axis a critically damped double integrator: ë = −σ²e − 2σė.
     pub fn torques(&self, s: &TrueState) -> Torques {
-        let p = &self.model;
-        let f = &p.friction;
-        let (sin_phi, cos_phi) = s.phi.sin_cos();
         let e_theta = wrap_angle(s.theta_ref - s.theta);
         let e_phi = wrap_angle(s.phi_ref - s.phi);
         let (st, sp) = (self.sigma_theta, self.sigma_phi);
-        let m = p.j2 - p.j1 * sin_phi * sin_phi;
-        let gyro = p.j_dx3 * s.omega * cos_phi;
-        let theta = m * (st * st * e_theta - 2.0 * st * s.theta_dot)
-            + f.f_vr * s.theta_dot
-            + f.f_cr * crate::dynamics::sgn(s.theta_dot)
-            - p.j1 * (2.0 * sin_phi * cos_phi) * s.theta_dot * s.phi_dot
-            + gyro * s.phi_dot;
-        let phi = p.j3 * sp * (sp * e_phi - 2.0 * s.phi_dot)
-            + p.j1 * sin_phi * cos_phi * s.theta_dot * s.theta_dot
-            + f.f_vb * s.phi_dot
-            + f.f_cb * crate::dynamics::sgn(s.phi_dot)
-            - gyro * s.theta_dot;
-        Torques { theta, phi }
+        linearizing_torques(&self.model, s, |inertia| {
+            [
+                inertia.m_theta * (st * st * e_theta - 2.0 * st * s.theta_dot),
+                inertia.j3 * sp * (sp * e_phi - 2.0 * s.phi_dot),
+            ]
+        })
     }
 }
 
@@ -88,16 +146,11 @@ impl Policy for FlController {
     }
 
     fn act(&mut self, input: &PolicyInput<'_>, actions: &mut [f32]) -> Result<(), SimError> {
-        if actions.len() != input.states.len() * ACT_DIM {
-            return Err(SimError::ActionShape {
-                expected: input.states.len() * ACT_DIM,
-                got: actions.len(),
-            });
-        }
+        check_action_shape(input, actions)?;
         for (s, a) in input.states.iter().zip(actions.chunks_mut(ACT_DIM)) {
-            let t = self.torques(s);
-            a[0] = (t.theta / (MAX_VOLTAGE * K_THETA)) as f32;
-            a[1] = (t.phi / (MAX_VOLTAGE * K_PHI)) as f32;
+            let [a_theta, a_phi] = torques_to_actions(self.torques(s));
+            a[0] = a_theta as f32;
+            a[1] = a_phi as f32;
         }
         Ok(())
     }

@@ -119,7 +119,9 @@ impl Scenario {
     }
 
     /// The scenario's episode under `policy` (441 samples), with `adjust` applied to its config
-    /// (e.g. a different substep count or the legacy inertia sign).
+    /// (e.g. a different substep count or the legacy inertia sign). The episode is one trial of
+    /// [`run_trials`], which calls [`Policy::begin_episodes`] before the first step, so a
+    /// controller with memory starts it afresh.
     pub fn rollout(
         &self,
         policy: &mut dyn Policy,

@@ -1,5 +1,5 @@
 //! `eval`: the evaluation protocol (spec §8: seeded trials, the §9 metrics) for a controller
-//! (`--policy fl`) or a trained run directory (`--checkpoint DIR`), as a table or JSON.
+//! (`--policy fl|pid|fl-i`, the classical registry) or a trained run directory (`--checkpoint DIR`), as a table or JSON.
 
 use clap::Args;
 use gyro_sim::eval::{evaluate, EvalOptions, DEFAULT_EVAL_SEED, DEFAULT_TRIALS};
@@ -10,7 +10,8 @@ use crate::util::envargs::EnvArgs;
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
-    /// Controller: fl (feedback linearization on the nominal model).
+    /// Controller: fl (feedback linearization on the nominal model), pid (PID per axis) or fl-i
+    /// (FL with integral action); `gyro-server baselines` runs them all.
     #[arg(long, default_value = "fl", conflicts_with = "checkpoint")]
     pub policy: String,
     /// Evaluate the trained policy of a run directory (written by `gyro-server train`) instead.
@@ -44,7 +45,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         .map(gyro_learner::run::load_trained)
         .transpose()?;
     let mut trained;
-    let mut fl;
+    let mut classical;
     let policy: &mut dyn Policy = match loaded {
         Some((algo, run, checkpoint)) => {
             trained_algo = algo;
@@ -56,8 +57,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             &mut trained
         }
         None => {
-            fl = policy_by_name(&args.policy)?;
-            fl.as_mut()
+            classical = policy_by_name(&args.policy)?;
+            classical.as_mut()
         }
     };
     let options = EvalOptions {

@@ -1,20 +1,17 @@
 //! `rollout`: one scenario episode with a controller, printed as JSON or CSV (and optionally
 //! drawn as a step-response plot).
 
-use anyhow::{bail, Context};
+use anyhow::Context;
 use clap::{Args, ValueEnum};
-use gyro_sim::{FlController, Policy, Scenario};
+use gyro_sim::{Policy, Scenario};
 
 use crate::util::envargs::EnvArgs;
 
-/// The controllers `rollout` and `eval` can run by name.
+/// The controllers `rollout` and `eval` can run by name: the classical registry
+/// ([`gyro_sim::classical`]).
 pub fn policy_by_name(name: &str) -> anyhow::Result<Box<dyn Policy>> {
-    match name {
-        "fl" => Ok(Box::new(FlController::default())),
-        other => bail!(
-            "unknown policy `{other}` (known: fl; for a trained run: `eval --checkpoint DIR`)"
-        ),
-    }
+    gyro_sim::classical::by_name(name)
+        .map_err(|e| anyhow::anyhow!("{e}; for a trained run: `eval --checkpoint DIR`"))
 }
 
 #[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
@@ -25,7 +22,8 @@ pub enum Format {
 
 #[derive(Args, Debug)]
 pub struct RolloutArgs {
-    /// Controller: fl (feedback linearization on the nominal model).
+    /// Controller: fl (feedback linearization on the nominal model), pid (PID per axis) or fl-i
+    /// (FL with integral action); `gyro-server baselines` compares them.
     #[arg(long, default_value = "fl")]
     pub policy: String,
     /// Scenario: step, multi-step, sine, fl-check, varying-disk, varying-disk-fast.
