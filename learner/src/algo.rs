@@ -10,7 +10,8 @@ use gyro_sim::{Policy, PolicyInput, SimError, ACT_DIM};
 
 use candle_core::{DType, Device, Tensor};
 
-use crate::error::{ensure, Context, Result};
+use crate::error::{ensure, invalid, Context, Result};
+use crate::export::ExportedPolicy;
 use crate::replay::Batch;
 use crate::rng::normal;
 use crate::rng::RunRng;
@@ -48,17 +49,80 @@ pub trait Algorithm: Send {
     fn save(&self, dir: &Path) -> Result<()>;
     /// Restores what [`Algorithm::save`] wrote.
     fn load(&mut self, dir: &Path) -> Result<()>;
+    /// The deterministic policy (what `act` computes without `explore`) as a plain description
+    /// of its computation and weights, for export ([`crate::export`]).
+    fn exported_policy(&self) -> Result<ExportedPolicy> {
+        Err(invalid(format!(
+            "{} cannot be exported: it describes no deterministic policy",
+            self.name()
+        )))
+    }
+    /// Actions for N observations from the given latent noise (N × 2, row-major): x₀ of a flow
+    /// policy, z of FQL's one-step policy. `act` is this with N(0, I) noise when exploring and
+    /// with 0 otherwise; what an exported graph's `noise` input is checked against. Policies
+    /// without a noise input refuse.
+    fn act_from_noise(
+        &mut self,
+        observations: &[f32],
+        noise: &[f32],
+        actions: &mut [f32],
+    ) -> Result<()> {
+        let _ = (observations, noise, actions);
+        Err(invalid(format!("{} has no noise input", self.name())))
+    }
+}
+
+/// Where the latent noise of a policy with a noise input comes from.
+pub enum Noise<'a> {
+    /// N(0, I) from the run's RNG: exploration.
+    Draw(&'a mut RunRng),
+    /// 0, so the action is a deterministic function of s: evaluation.
+    Zero,
+    /// Given values, N × d row-major ([`Algorithm::act_from_noise`]).
+    Given(&'a [f32]),
+}
+
+impl<'a> Noise<'a> {
+    /// What `act(…, rng, explore)` uses.
+    pub fn for_acting(rng: &'a mut RunRng, explore: bool) -> Noise<'a> {
+        if explore {
+            Noise::Draw(rng)
+        } else {
+            Noise::Zero
+        }
+    }
+
+    /// The `[n, d]` noise tensor.
+    pub fn tensor(self, (n, d): (usize, usize), dtype: DType, device: &Device) -> Result<Tensor> {
+        match self {
+            Noise::Draw(rng) => normal(rng, (n, d), dtype, device),
+            Noise::Zero => Tensor::zeros((n, d), dtype, device).ctx("zero noise"),
+            Noise::Given(values) => {
+                ensure!(
+                    values.len() == n * d,
+                    "{} noise values for {n} rows of {d}",
+                    values.len()
+                );
+                ensure!(
+                    values.iter().all(|v| v.is_finite()),
+                    "the noise has a value that is not finite"
+                );
+                Tensor::from_slice(values, (n, d), device)
+                    .and_then(|t| t.to_dtype(dtype))
+                    .ctx("given noise")
+            }
+        }
+    }
 }
 
 /// The acting step every policy with a latent noise input shares: checks the shapes, builds the
-/// observation tensor, draws the noise (N(0, I) when exploring, 0 — a deterministic function of
-/// s, for evaluation — otherwise), runs `policy(s, noise)` and copies the actions out.
+/// observation tensor and the noise ([`Noise`]), runs `policy(s, noise)` and copies the actions
+/// out.
 pub fn act_with_noise(
     observations: &[f32],
     actions: &mut [f32],
     (obs_dim, act_dim): (usize, usize),
-    rng: &mut RunRng,
-    explore: bool,
+    noise: Noise<'_>,
     policy: impl FnOnce(&Tensor, &Tensor) -> Result<Tensor>,
 ) -> Result<()> {
     let n = observations.len() / obs_dim;
@@ -69,11 +133,7 @@ pub fn act_with_noise(
         actions.len()
     );
     let s = Tensor::from_slice(observations, (n, obs_dim), &Device::Cpu).ctx("observations")?;
-    let noise = if explore {
-        normal(rng, (n, act_dim), DType::F32, &Device::Cpu)?
-    } else {
-        Tensor::zeros((n, act_dim), DType::F32, &Device::Cpu).ctx("zero noise")?
-    };
+    let noise = noise.tensor((n, act_dim), DType::F32, &Device::Cpu)?;
     let a: Vec<f32> = policy(&s, &noise)?
         .flatten_all()
         .and_then(|a| a.to_vec1())

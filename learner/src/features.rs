@@ -24,6 +24,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::algo::{Algorithm, Metric};
 use crate::error::{invalid, Context, Result};
+use crate::export::ExportedPolicy;
 use crate::replay::Batch;
 use crate::rng::RunRng;
 
@@ -167,6 +168,34 @@ impl Algorithm for Encoded {
 
     fn load(&mut self, dir: &Path) -> Result<()> {
         self.inner.load(dir)
+    }
+
+    fn act_from_noise(
+        &mut self,
+        observations: &[f32],
+        noise: &[f32],
+        actions: &mut [f32],
+    ) -> Result<()> {
+        let mut encoded = observations.to_vec();
+        self.observation.encode_in_place(&mut encoded)?;
+        self.inner.act_from_noise(&encoded, noise, actions)
+    }
+
+    /// The inner policy behind this encoding (which the exported graph computes itself).
+    fn exported_policy(&self) -> Result<ExportedPolicy> {
+        let inner = self.inner.exported_policy()?;
+        if inner.observation != Observation::Raw {
+            return Err(invalid(format!(
+                "{} is encoded twice ({} inside {})",
+                self.name(),
+                inner.observation.name(),
+                self.observation.name()
+            )));
+        }
+        Ok(ExportedPolicy {
+            observation: self.observation,
+            ..inner
+        })
     }
 }
 

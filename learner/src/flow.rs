@@ -113,6 +113,14 @@ impl FlowPolicy {
     pub fn act(&self, s: &Tensor, x0: &Tensor) -> Result<Tensor> {
         sample_actions(&self.net.detached(), s, x0, self.config.steps)
     }
+
+    /// The sampler as an exportable description: K Euler steps of the velocity network.
+    pub fn exported_graph(&self) -> Result<crate::export::PolicyGraph> {
+        Ok(crate::export::PolicyGraph::EulerFlow {
+            velocity: crate::export::Network::from_weights(&self.net.detached())?,
+            steps: self.config.steps,
+        })
+    }
 }
 
 /// A [B, 1] column holding τ.

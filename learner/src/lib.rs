@@ -18,6 +18,7 @@
 //! | [`features`] | observation features the networks see (`raw`, or the tracking `errors`) and the wrapper that applies them |
 //! | [`algo`] | the [`algo::Algorithm`] trait the training loop drives, and its evaluation adapter |
 //! | [`algos`] | the algorithms, one file each, their kit, and the registry: the one place an algorithm is named |
+//! | [`export`] | a deterministic policy as plain data, its ONNX graph, and the export of a run's checkpoint |
 //! | [`train`] | the shared training loop: offline and online phases, evaluation, metric events, exact checkpoints |
 //! | [`env`] | [`env::EnvSource`]: the trait every environment source (local or remote) implements |
 //! | [`datagen`] | the named offline datasets (`fl-expert`, `fl-noisy`, `random`, `mixed`) and their generator |
@@ -39,6 +40,7 @@ pub mod datagen;
 pub mod dataset;
 pub mod env;
 pub mod error;
+pub mod export;
 pub mod features;
 pub mod flow;
 pub mod gemm;

@@ -586,6 +586,14 @@ impl MlpWeights {
         self.members
     }
 
+    pub fn input_dim(&self) -> usize {
+        self.input_dim
+    }
+
+    pub fn activation(&self) -> Activation {
+        self.activation
+    }
+
     pub fn layers(&self) -> &[LayerWeights] {
         &self.layers
     }

@@ -8,8 +8,9 @@ use candle_core::DType;
 use serde::{Deserialize, Serialize};
 
 use super::registry::AlgoConfig;
-use crate::algo::{act_with_noise, Algorithm, Metric};
+use crate::algo::{act_with_noise, Algorithm, Metric, Noise};
 use crate::error::{ensure, invalid, Context, Result};
+use crate::export::ExportedPolicy;
 use crate::flow::{bc_loss_sampled, FlowConfig, FlowPolicy};
 use crate::optim::{clip_grad_norm, Adam, AdamConfig};
 use crate::params::ParamStore;
@@ -148,9 +149,26 @@ impl Algorithm for Bc {
         explore: bool,
     ) -> Result<()> {
         let dims = (self.config.flow.obs_dim, self.config.flow.act_dim);
-        act_with_noise(observations, actions, dims, rng, explore, |s, x0| {
+        let noise = Noise::for_acting(rng, explore);
+        act_with_noise(observations, actions, dims, noise, |s, x0| {
             self.policy.act(s, x0)
         })
+    }
+
+    fn act_from_noise(
+        &mut self,
+        observations: &[f32],
+        noise: &[f32],
+        actions: &mut [f32],
+    ) -> Result<()> {
+        let dims = (self.config.flow.obs_dim, self.config.flow.act_dim);
+        act_with_noise(observations, actions, dims, Noise::Given(noise), |s, x0| {
+            self.policy.act(s, x0)
+        })
+    }
+
+    fn exported_policy(&self) -> Result<ExportedPolicy> {
+        Ok(ExportedPolicy::raw(self.policy.exported_graph()?))
     }
 
     fn save(&self, dir: &Path) -> Result<()> {

@@ -21,8 +21,9 @@ use serde::{Deserialize, Serialize};
 
 use super::kit::{scalar, td_loss, TdInputs};
 use super::registry::AlgoConfig;
-use crate::algo::{act_with_noise, Algorithm, Metric};
+use crate::algo::{act_with_noise, Algorithm, Metric, Noise};
 use crate::error::{ensure, invalid, Context, Result};
+use crate::export::{ExportedPolicy, Network, PolicyGraph};
 use crate::flow::{bc_loss_sampled, clip_action, sample_actions, FlowConfig, FlowPolicy};
 use crate::nn::{Activation, Aggregate, Mlp, MlpConfig};
 use crate::optim::{clip_grad_norm, polyak_update, Adam, AdamConfig};
@@ -261,9 +262,31 @@ impl Algorithm for Fql {
         rng: &mut RunRng,
         explore: bool,
     ) -> Result<()> {
-        act_with_noise(observations, actions, (OBS, ACT), rng, explore, |s, z| {
+        let noise = Noise::for_acting(rng, explore);
+        act_with_noise(observations, actions, (OBS, ACT), noise, |s, z| {
             self.act_tensor(s, z)
         })
+    }
+
+    fn act_from_noise(
+        &mut self,
+        observations: &[f32],
+        noise: &[f32],
+        actions: &mut [f32],
+    ) -> Result<()> {
+        act_with_noise(
+            observations,
+            actions,
+            (OBS, ACT),
+            Noise::Given(noise),
+            |s, z| self.act_tensor(s, z),
+        )
+    }
+
+    /// The one-step policy μ(s, z), clipped.
+    fn exported_policy(&self) -> Result<ExportedPolicy> {
+        let net = Network::from_weights(&self.actor.detached())?;
+        Ok(ExportedPolicy::raw(PolicyGraph::NoiseConditioned { net }))
     }
 
     fn save(&self, dir: &Path) -> Result<()> {

@@ -12,8 +12,9 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use super::registry::AlgoConfig;
-use crate::algo::{Algorithm, Metric};
+use crate::algo::{Algorithm, Metric, Noise};
 use crate::error::{invalid, Result};
+use crate::export::ExportedPolicy;
 use crate::replay::Batch;
 use crate::rng::RunRng;
 
@@ -149,6 +150,20 @@ impl Algorithm for Qam {
         explore: bool,
     ) -> Result<()> {
         self.core.act(observations, actions, rng, explore)
+    }
+
+    fn act_from_noise(
+        &mut self,
+        observations: &[f32],
+        noise: &[f32],
+        actions: &mut [f32],
+    ) -> Result<()> {
+        self.core
+            .act_from(observations, actions, Noise::Given(noise))
+    }
+
+    fn exported_policy(&self) -> Result<ExportedPolicy> {
+        self.core.exported_policy()
     }
 
     /// L_BC on v_ψ alone ([`Qam::bc_step`]).

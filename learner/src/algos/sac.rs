@@ -24,6 +24,7 @@ use std::path::Path;
 use super::registry::AlgoConfig;
 use crate::algo::{Algorithm, Metric};
 use crate::error::{Context, Result};
+use crate::export::ExportedPolicy;
 use crate::replay::Batch;
 use crate::rng::RunRng;
 
@@ -111,6 +112,10 @@ impl Algorithm for Sac {
         explore: bool,
     ) -> Result<()> {
         self.core.act(observations, actions, rng, explore)
+    }
+
+    fn exported_policy(&self) -> Result<ExportedPolicy> {
+        self.core.exported_policy()
     }
 
     fn save(&self, dir: &Path) -> Result<()> {

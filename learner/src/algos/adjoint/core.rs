@@ -9,8 +9,9 @@ use candle_core::{DType, Device, Tensor};
 
 use serde_json::Value;
 
-use crate::algo::Metric;
+use crate::algo::{Metric, Noise};
 use crate::error::{ensure, invalid, Context, Result};
+use crate::export::ExportedPolicy;
 use crate::flow::{bc_loss, bc_loss_sampled, clip_action, sample_actions, FlowPolicy};
 use crate::nn::Mlp;
 use crate::optim::{clip_grad_norm, grad_norm, polyak_update, Adam, AdamConfig};
@@ -217,6 +218,13 @@ impl AmCore {
         rng: &mut RunRng,
         explore: bool,
     ) -> Result<()> {
+        self.act_from(observations, actions, Noise::for_acting(rng, explore))
+    }
+
+    /// v_θ's ODE sampler from the given x₀ ([`Algorithm::act_from_noise`]).
+    ///
+    /// [`Algorithm::act_from_noise`]: crate::algo::Algorithm::act_from_noise
+    pub fn act_from(&self, observations: &[f32], actions: &mut [f32], x0: Noise<'_>) -> Result<()> {
         let (o, d) = (self.config.obs_dim, self.config.act_dim);
         ensure!(
             observations.len().is_multiple_of(o) && actions.len() * o == observations.len() * d,
@@ -231,11 +239,7 @@ impl AmCore {
         let s = Tensor::from_slice(observations, (n, o), &self.device())
             .and_then(|s| s.to_dtype(self.dtype()))
             .ctx("observations")?;
-        let x0 = if explore {
-            normal(rng, (n, d), self.dtype(), &self.device())?
-        } else {
-            Tensor::zeros((n, d), self.dtype(), &self.device()).ctx("x₀ = 0")?
-        };
+        let x0 = x0.tensor((n, d), self.dtype(), &self.device())?;
         let a: Vec<f32> = self
             .policy
             .act(&s, &x0)?
@@ -245,6 +249,11 @@ impl AmCore {
             .ctx("reading actions")?;
         actions.copy_from_slice(&a);
         Ok(())
+    }
+
+    /// v_θ's sampler, the policy that acts, for export.
+    pub fn exported_policy(&self) -> Result<ExportedPolicy> {
+        Ok(ExportedPolicy::raw(self.policy.exported_graph()?))
     }
 
     /// Steps v_ψ, v_θ and (with `critic`) the critic with `grads`; returns how many groups

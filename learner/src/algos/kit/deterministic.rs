@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::algo::{Algorithm, Metric};
 use crate::error::{ensure, invalid, Context, Result};
+use crate::export::{ExportedPolicy, Head, Network, PolicyGraph};
 use crate::nn::{Activation, Mlp, MlpConfig, MlpWeights};
 use crate::optim::{polyak_update, Adam, AdamConfig};
 use crate::params::ParamStore;
@@ -289,6 +290,14 @@ impl DeterministicCore {
         Self::mu(&self.actor.detached(), s)
     }
 
+    /// μ(s) = tanh(MLP(s)) for export.
+    pub fn exported_policy(&self) -> Result<ExportedPolicy> {
+        Ok(ExportedPolicy::raw(PolicyGraph::Mlp {
+            net: Network::from_weights(&self.actor.detached())?,
+            head: Head::Tanh,
+        }))
+    }
+
     /// The batch in the networks' dtype.
     pub fn batch(&self, batch: &Batch) -> Result<BatchTensors> {
         batch_tensors(
@@ -505,6 +514,10 @@ impl<O: ActorObjective> Algorithm for DeterministicAgent<O> {
         explore: bool,
     ) -> Result<()> {
         self.core.act(observations, actions, rng, explore)
+    }
+
+    fn exported_policy(&self) -> Result<ExportedPolicy> {
+        self.core.exported_policy()
     }
 
     fn save(&self, dir: &Path) -> Result<()> {

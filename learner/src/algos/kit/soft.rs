@@ -9,6 +9,7 @@ use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ensure, invalid, Context, Result};
+use crate::export::ExportedPolicy;
 use crate::optim::{Adam, AdamConfig};
 use crate::params::ParamStore;
 use crate::replay::Batch;
@@ -234,6 +235,11 @@ impl SoftCore {
 
     pub fn policy(&self) -> &TanhGaussian {
         &self.policy
+    }
+
+    /// The deterministic policy tanh μ for export.
+    pub fn exported_policy(&self) -> Result<ExportedPolicy> {
+        Ok(ExportedPolicy::raw(self.policy.exported_graph()?))
     }
 
     pub fn critic(&self) -> &TwinCritic {

@@ -4,6 +4,7 @@
 use candle_core::{Tensor, D};
 
 use crate::error::{Context, Result};
+use crate::export::{Head, Network, PolicyGraph};
 use crate::nn::{Activation, Mlp, MlpConfig, MlpWeights};
 use crate::ops::softplus;
 use crate::params::ParamStore;
@@ -106,5 +107,13 @@ impl TanhGaussian {
     /// The deterministic action tanh μ.
     pub fn mean_action(&self, w: &MlpWeights, s: &Tensor) -> Result<Tensor> {
         self.dist(w, s)?.0.tanh().ctx("tanh μ")
+    }
+
+    /// The deterministic action tanh μ for export.
+    pub fn exported_graph(&self) -> Result<PolicyGraph> {
+        Ok(PolicyGraph::Mlp {
+            net: Network::from_weights(&self.mlp.detached())?,
+            head: Head::TanhOfMean,
+        })
     }
 }

@@ -47,6 +47,7 @@ use serde::{Deserialize, Serialize};
 use super::registry::AlgoConfig;
 use crate::algo::{Algorithm, Metric};
 use crate::error::{ensure, invalid, Context, Result};
+use crate::export::ExportedPolicy;
 use crate::optim::{Adam, AdamConfig};
 use crate::params::ParamStore;
 use crate::replay::Batch;
@@ -689,6 +690,10 @@ impl Algorithm for Parpi {
         explore: bool,
     ) -> Result<()> {
         self.core.act(observations, actions, rng, explore)
+    }
+
+    fn exported_policy(&self) -> Result<ExportedPolicy> {
+        self.core.exported_policy()
     }
 
     fn save(&self, dir: &Path) -> Result<()> {
