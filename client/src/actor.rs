@@ -261,6 +261,9 @@ async fn drive(
             run_id: args.run.clone(),
             observations: obs.clone(),
             explore: args.explore,
+            // The run's current policy, and an end when the run ends: a finished run's
+            // checkpoints would answer otherwise.
+            checkpoint: "live".into(),
         });
         let acted = match learner.inner.act(req).await {
             Ok(r) => r.into_inner(),

@@ -99,6 +99,41 @@ enum RunsCommand {
         #[arg(long)]
         key: Vec<String>,
     },
+    /// Export a run's trained policy as an ONNX file (ExportPolicy).
+    Export(ExportArgs),
+    /// Actions of a run's policy for observations (Act): the live policy of a running run, else
+    /// its best checkpoint's.
+    Act(ActArgs),
+}
+
+#[derive(Args, Debug)]
+struct ExportArgs {
+    id: String,
+    /// Where to write the file (`-`: stdout).
+    #[arg(short, long, value_name = "FILE")]
+    output: String,
+    /// best (the best evaluation's checkpoint, else the latest) or latest.
+    #[arg(long, default_value = "best")]
+    checkpoint: String,
+    /// File format.
+    #[arg(long, default_value = "onnx")]
+    format: String,
+}
+
+#[derive(Args, Debug)]
+struct ActArgs {
+    id: String,
+    /// Observations as JSON: rows of 9 numbers (`[[…], …]`) or N × 9 numbers in one array; `-`
+    /// reads them from stdin.
+    #[arg(long, value_name = "JSON|-")]
+    observations: String,
+    /// live (a running run's current policy), best or latest; default: live while the run
+    /// runs, else best.
+    #[arg(long, default_value = "")]
+    checkpoint: String,
+    /// Add the live policy's exploration noise.
+    #[arg(long)]
+    explore: bool,
 }
 
 #[derive(Args, Debug)]
@@ -642,9 +677,131 @@ async fn execute(cli: &Cli) -> Result<(), Failure> {
                 }
             }
         }
+        RunsCommand::Export(a) => {
+            let req = client.request(pb::ExportPolicyRequest {
+                run_id: a.id.clone(),
+                checkpoint: a.checkpoint.clone(),
+                format: a.format.clone(),
+            });
+            let file = client.inner.export_policy(req).await?.into_inner();
+            write_output(&a.output, &file.model)?;
+            let to_stdout = a.output == "-";
+            if json && !to_stdout {
+                let metadata: Value =
+                    serde_json::from_str(&file.metadata_json).unwrap_or(Value::Null);
+                println!(
+                    "{}",
+                    json!({
+                        "run_id": a.id, "file": a.output, "bytes": file.model.len(),
+                        "format": file.format, "checkpoint": file.checkpoint,
+                        "updates": file.updates, "algo": file.algo,
+                        "file_name": file.file_name, "metadata": metadata,
+                    })
+                );
+            } else {
+                eprintln!(
+                    "{} {} checkpoint at {} updates ({}) → {} ({} bytes, {})",
+                    a.id,
+                    file.checkpoint,
+                    file.updates,
+                    file.algo,
+                    if to_stdout { "stdout" } else { &a.output },
+                    file.model.len(),
+                    file.format
+                );
+            }
+        }
+        RunsCommand::Act(a) => {
+            let observations = read_observations(&a.observations)?;
+            let rows = observations.len() / 9;
+            let req = client.request(pb::ActRequest {
+                run_id: a.id.clone(),
+                observations,
+                explore: a.explore,
+                checkpoint: a.checkpoint.clone(),
+            });
+            let acted = client.inner.act(req).await?.into_inner();
+            let actions: Vec<Value> = acted
+                .actions
+                .chunks(2)
+                .map(|r| json!(r.iter().map(|&v| number(v as f64)).collect::<Vec<_>>()))
+                .collect();
+            if json {
+                println!(
+                    "{}",
+                    json!({
+                        "run_id": acted.run_id, "actions": actions,
+                        "policy_version": acted.policy_version, "checkpoint": acted.checkpoint,
+                        "success_rate": acted.success_rate.map(number),
+                    })
+                );
+            } else {
+                eprintln!(
+                    "{} {} policy at {} updates{}: {rows} rows",
+                    acted.run_id,
+                    acted.checkpoint,
+                    acted.policy_version,
+                    acted
+                        .success_rate
+                        .map_or(String::new(), |s| format!(" (success {:.1} %)", 100.0 * s))
+                );
+                for r in acted.actions.chunks(2) {
+                    println!("{} {}", r[0], r[1]);
+                }
+            }
+        }
         RunsCommand::Watch(_) => unreachable!("handled above"),
     }
     Ok(())
+}
+
+/// Observations from `--observations`: JSON text, or `-` for stdin; rows of 9 or one flat
+/// array. Shapes are the server's to check (it says what is wrong with them).
+fn read_observations(arg: &str) -> anyhow::Result<Vec<f32>> {
+    let text = if arg.trim() == "-" {
+        let mut t = String::new();
+        std::io::Read::read_to_string(&mut std::io::stdin(), &mut t)
+            .context("cannot read observations from stdin")?;
+        t
+    } else {
+        arg.to_string()
+    };
+    let value: Value = serde_json::from_str(text.trim())
+        .context("--observations must be JSON: [[9 numbers], …] or [N × 9 numbers]")?;
+    let Value::Array(items) = value else {
+        anyhow::bail!("--observations must be a JSON array");
+    };
+    let mut out = Vec::new();
+    for (i, item) in items.iter().enumerate() {
+        match item {
+            Value::Array(row) => {
+                for v in row {
+                    out.push(v.as_f64().with_context(|| {
+                        format!("observation row {i} holds a value that is not a number: {v}")
+                    })? as f32);
+                }
+            }
+            v => out.push(
+                v.as_f64()
+                    .with_context(|| format!("observation {i} is not a number: {v}"))?
+                    as f32,
+            ),
+        }
+    }
+    Ok(out)
+}
+
+/// Writes `bytes` to `path` (through a temporary file renamed into place), or to stdout for `-`.
+fn write_output(path: &str, bytes: &[u8]) -> anyhow::Result<()> {
+    if path == "-" {
+        let mut out = std::io::stdout().lock();
+        out.write_all(bytes).context("cannot write to stdout")?;
+        return out.flush().context("cannot write to stdout");
+    }
+    let target = std::path::Path::new(path);
+    let tmp = target.with_extension("part");
+    std::fs::write(&tmp, bytes).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, target).with_context(|| format!("cannot write {}", target.display()))
 }
 
 fn main() -> ExitCode {

@@ -10,6 +10,12 @@
 //! an optional [`ActorHub`], which answers remote actors' action requests and adds the
 //! transitions they push; with [`ActorMode::Remote`] those transitions are the online phase's
 //! only experience (see [`crate::actors`]).
+//!
+//! Checkpoints (with a checkpoint directory): `step-N/` every `checkpoint_every` updates and at
+//! the end, exact (algorithm, replay, loop state), for resuming; and `best/`, the policy of the
+//! best evaluation so far (see [`BestRecord::beats`] for the rule), the algorithm's files only,
+//! with `best.json` ([`BestRecord`]), for serving. Writing `best/` reads the algorithm and
+//! nothing else, so it changes no training number.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -285,20 +291,21 @@ impl Trainer<'_> {
         };
         if let Some(dir) = resume {
             self.algo.load(dir)?;
-            replay = ReplayBuffer::load(&dir.join("replay.safetensors"))?;
-            let text = std::fs::read_to_string(dir.join("loop.json")).map_err(|source| {
+            replay = ReplayBuffer::load(&dir.join(REPLAY_FILE))?;
+            let text = std::fs::read_to_string(dir.join(LOOP_FILE)).map_err(|source| {
                 LearnerError::Io {
-                    path: dir.join("loop.json"),
+                    path: dir.join(LOOP_FILE),
                     source,
                 }
             })?;
             state = serde_json::from_str(&text).map_err(|e| LearnerError::BadFile {
-                path: dir.join("loop.json"),
+                path: dir.join(LOOP_FILE),
                 message: e.to_string(),
             })?;
         } else if let Some(d) = dataset {
             replay.push_dataset(d)?;
         }
+        let mut best = self.previous_best(resume.is_some(), state.updates)?;
         let started = Instant::now() - std::time::Duration::from_secs_f64(state.elapsed);
         let now = |s: &Instant| s.elapsed().as_secs_f64();
         let total_updates = cfg.offline_steps + cfg.online_steps * cfg.updates_per_step as u64;
@@ -312,7 +319,8 @@ impl Trainer<'_> {
         let after_update = |this: &mut Self,
                             state: &mut LoopState,
                             replay: &mut ReplayBuffer,
-                            window: &mut Window|
+                            window: &mut Window,
+                            best: &mut Option<BestRecord>|
          -> Result<()> {
             if !(this.progress)(state.updates, total_updates) {
                 return Err(LearnerError::Cancelled);
@@ -348,6 +356,7 @@ impl Trainer<'_> {
                     state.env_steps,
                     now(&started),
                 ))?;
+                this.keep_if_best(report, state, best)?;
             }
             if cfg.checkpoint_every > 0
                 && state.updates.is_multiple_of(cfg.checkpoint_every)
@@ -395,7 +404,7 @@ impl Trainer<'_> {
             let m = self.algo.update(&batch, &mut state.rng)?;
             window.add(&m);
             state.updates += 1;
-            after_update(self, &mut state, &mut replay, &mut window)?;
+            after_update(self, &mut state, &mut replay, &mut window, &mut best)?;
         }
         // Online phase, fed by remote actors.
         if cfg.online_steps > 0 && remote {
@@ -425,7 +434,7 @@ impl Trainer<'_> {
                         let m = self.algo.update(&batch, &mut state.rng)?;
                         window.add(&m);
                         state.updates += 1;
-                        after_update(self, &mut state, &mut replay, &mut window)?;
+                        after_update(self, &mut state, &mut replay, &mut window, &mut best)?;
                     }
                 }
             }
@@ -486,7 +495,7 @@ impl Trainer<'_> {
                     let m = self.algo.update(&batch, &mut state.rng)?;
                     window.add(&m);
                     state.updates += 1;
-                    after_update(self, &mut state, &mut replay, &mut window)?;
+                    after_update(self, &mut state, &mut replay, &mut window, &mut best)?;
                 }
             }
         }
@@ -522,7 +531,97 @@ impl Trainer<'_> {
             state.env_steps,
             now(&started),
         ))?;
+        self.keep_if_best(report.clone(), &state, &mut best)?;
         Ok(report)
+    }
+
+    /// The best evaluation recorded in `DIR/best/` that this run keeps: none for a fresh start
+    /// (a `best/` left by an earlier attempt that never checkpointed is removed), and on resume
+    /// the recorded one unless it is newer than the resumed checkpoint (that part of the run is
+    /// trained again, and its metric events are dropped too, so its best goes with it). An
+    /// unreadable `best.json` is logged and replaced by the next evaluation.
+    fn previous_best(&self, resuming: bool, resumed_updates: u64) -> Result<Option<BestRecord>> {
+        let Some(root) = &self.checkpoint_dir else {
+            return Ok(None);
+        };
+        let dir = root.join(BEST_DIR);
+        if !dir.exists() {
+            return Ok(None);
+        }
+        let kept = if resuming {
+            match BestRecord::read(&dir) {
+                Ok(record) if record.updates <= resumed_updates => Some(record),
+                Ok(_) => None,
+                Err(e) => {
+                    tracing::warn!("{e}; the next evaluation writes a new best checkpoint");
+                    None
+                }
+            }
+        } else {
+            None
+        };
+        if kept.is_none() {
+            std::fs::remove_dir_all(&dir).map_err(|source| LearnerError::Io {
+                path: dir.clone(),
+                source,
+            })?;
+        }
+        Ok(kept)
+    }
+
+    /// Writes `DIR/best/` when `report` beats `best` (and then remembers it).
+    fn keep_if_best(
+        &mut self,
+        report: EvalReport,
+        state: &LoopState,
+        best: &mut Option<BestRecord>,
+    ) -> Result<()> {
+        let Some(root) = self.checkpoint_dir.clone() else {
+            return Ok(());
+        };
+        let record = BestRecord {
+            updates: state.updates,
+            env_steps: state.env_steps,
+            success_rate: report.success_rate,
+            mean_mae: BestRecord::mean_mae_of(&report),
+            report,
+        };
+        if best.as_ref().is_some_and(|b| !record.beats(b)) {
+            return Ok(());
+        }
+        self.write_best(&root, &record)?;
+        *best = Some(record);
+        Ok(())
+    }
+
+    /// `DIR/best/` with the algorithm's files and `best.json`: written into a temporary
+    /// directory, then swapped in with two renames (the old one moved aside first, since a
+    /// directory cannot be renamed over a non-empty one), so `best/` is never half written.
+    fn write_best(&mut self, root: &Path, record: &BestRecord) -> Result<()> {
+        let io = |path: &Path, source| LearnerError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let final_dir = root.join(BEST_DIR);
+        let tmp = root.join(".tmp-best");
+        let old = root.join(".old-best");
+        for stale in [&tmp, &old] {
+            if stale.exists() {
+                std::fs::remove_dir_all(stale).map_err(|e| io(stale, e))?;
+            }
+        }
+        std::fs::create_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
+        self.algo.save(&tmp)?;
+        let json = serde_json::to_string_pretty(record).map_err(|e| invalid(e.to_string()))?;
+        std::fs::write(tmp.join(BEST_FILE), json).map_err(|e| io(&tmp, e))?;
+        if final_dir.exists() {
+            std::fs::rename(&final_dir, &old).map_err(|e| io(&final_dir, e))?;
+        }
+        std::fs::rename(&tmp, &final_dir).map_err(|e| io(&final_dir, e))?;
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(|e| io(&old, e))?;
+        }
+        Ok(())
     }
 
     /// Lends the algorithm and the replay to the actor hub, if there is one; returns the
@@ -555,9 +654,9 @@ impl Trainer<'_> {
         }
         std::fs::create_dir_all(&tmp).map_err(|e| io(&tmp, e))?;
         self.algo.save(&tmp)?;
-        replay.save(&tmp.join("replay.safetensors"))?;
+        replay.save(&tmp.join(REPLAY_FILE))?;
         let json = serde_json::to_string_pretty(state).map_err(|e| invalid(e.to_string()))?;
-        std::fs::write(tmp.join("loop.json"), json).map_err(|e| io(&tmp, e))?;
+        std::fs::write(tmp.join(LOOP_FILE), json).map_err(|e| io(&tmp, e))?;
         if final_dir.exists() {
             std::fs::remove_dir_all(&final_dir).map_err(|e| io(&final_dir, e))?;
         }
@@ -566,7 +665,81 @@ impl Trainer<'_> {
     }
 }
 
-/// The newest complete checkpoint under `dir` (`step-N/` directories; temporaries are ignored).
+/// The best checkpoint's directory under a checkpoint directory (`DIR/best/`).
+pub const BEST_DIR: &str = "best";
+/// The record of the best checkpoint, inside [`BEST_DIR`].
+pub const BEST_FILE: &str = "best.json";
+/// The loop state of a `step-N/` checkpoint.
+pub const LOOP_FILE: &str = "loop.json";
+/// The replay buffer of a `step-N/` checkpoint.
+pub const REPLAY_FILE: &str = "replay.safetensors";
+
+/// `best.json`: which evaluation made `best/` the best so far.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BestRecord {
+    /// Updates the policy had (the evaluation's step).
+    pub updates: u64,
+    /// Environment steps it had seen.
+    pub env_steps: u64,
+    pub success_rate: f64,
+    /// Mean of the θ and φ MAE [rad]; `None` when not a number.
+    pub mean_mae: Option<f64>,
+    /// The whole evaluation (the `eval --json` schema), with the trials it had (periodic
+    /// evaluations have `eval_trials`, the final one `final_eval_trials`).
+    pub report: EvalReport,
+}
+
+impl BestRecord {
+    /// The tie-breaker of [`BestRecord::beats`]: mean of θ and φ MAE, `None` if not finite.
+    pub fn mean_mae_of(report: &EvalReport) -> Option<f64> {
+        Some(0.5 * (report.theta.mae + report.phi.mae)).filter(|m| m.is_finite())
+    }
+
+    /// The rule for a new best: a higher success rate; at an equal success rate, a lower mean
+    /// θ/φ MAE (a MAE that is not a number loses to any number). A full tie keeps the earlier
+    /// one, so the best moves only for a real improvement.
+    pub fn beats(&self, other: &BestRecord) -> bool {
+        if self.success_rate != other.success_rate {
+            return self.success_rate > other.success_rate;
+        }
+        match (self.mean_mae, other.mean_mae) {
+            (Some(a), Some(b)) => a < b,
+            (Some(_), None) => true,
+            (None, _) => false,
+        }
+    }
+
+    /// Reads `dir/best.json`.
+    pub fn read(dir: &Path) -> Result<BestRecord> {
+        let path = dir.join(BEST_FILE);
+        let text = std::fs::read_to_string(&path).map_err(|source| LearnerError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        serde_json::from_str(&text).map_err(|e| LearnerError::BadFile {
+            path,
+            message: e.to_string(),
+        })
+    }
+}
+
+/// Whether the `step-N/` checkpoint `dir` ends the schedule of `config` (its loop state has
+/// every offline update and every online step done): the final evaluation belongs to it.
+pub fn checkpoint_is_final(dir: &Path, config: &TrainConfig) -> Result<bool> {
+    let path = dir.join(LOOP_FILE);
+    let text = std::fs::read_to_string(&path).map_err(|source| LearnerError::Io {
+        path: path.clone(),
+        source,
+    })?;
+    let state: LoopState = serde_json::from_str(&text).map_err(|e| LearnerError::BadFile {
+        path,
+        message: e.to_string(),
+    })?;
+    Ok(state.updates >= config.offline_steps && state.online_batched_steps >= config.online_steps)
+}
+
+/// The newest complete checkpoint under `dir` (`step-N/` directories; temporaries and `best/`
+/// are ignored).
 pub fn latest_checkpoint(dir: &Path) -> Option<PathBuf> {
     let mut steps: Vec<PathBuf> = std::fs::read_dir(dir)
         .ok()?
@@ -740,6 +913,200 @@ mod tests {
         .unwrap_err();
         assert!(err.to_string().contains("replay"), "{err}");
         std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// `best/` is written whenever an evaluation beats the best so far, and writing it changes
+    /// nothing the run measures: the same events and report as a run without checkpoints.
+    #[test]
+    fn the_best_checkpoint_follows_the_rule_and_changes_no_training_number() {
+        let dataset = datagen::generate(
+            &datagen::DatasetSpec {
+                episodes: 4,
+                parallel: 4,
+                ..datagen::preset("fl-noisy").unwrap()
+            },
+            |_| true,
+        )
+        .unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = TrainConfig {
+            eval_every: 10,
+            ..config()
+        };
+        let mut progress = |_: u64, _: u64| true;
+        let mut train = |checkpoint_dir: Option<PathBuf>| {
+            let mut algo = small_bc(5);
+            let mut sink = Memory(vec![]);
+            let report = Trainer {
+                config: cfg.clone(),
+                algo: &mut algo,
+                sink: &mut sink,
+                checkpoint_dir,
+                progress: &mut progress,
+                actors: None,
+            }
+            .run(Some(&dataset), None, None)
+            .unwrap();
+            // Everything but the wall-clock rates.
+            let events: Vec<(String, u64, f64)> = sink
+                .0
+                .into_iter()
+                .filter(|e| !e.key.starts_with("perf/"))
+                .map(|e| (e.key, e.step, e.value))
+                .collect();
+            (report, events)
+        };
+        let (plain, plain_events) = train(None);
+        let (with_best, events) = train(Some(dir.path().to_path_buf()));
+        assert_eq!(with_best, plain);
+        assert_eq!(events, plain_events);
+
+        // The recorded best is the evaluation the rule picks among the run's evaluations.
+        let value = |key: &str, step: u64| {
+            events
+                .iter()
+                .find(|e| e.0 == key && e.1 == step)
+                .map(|e| e.2)
+                .unwrap()
+        };
+        let evaluations: Vec<(u64, f64, f64)> = events
+            .iter()
+            .filter(|e| e.0 == "eval/success_rate")
+            .map(|e| {
+                let mae = 0.5 * (value("eval/theta_mae", e.1) + value("eval/phi_mae", e.1));
+                (e.1, e.2, mae)
+            })
+            .collect();
+        assert_eq!(
+            evaluations.iter().map(|e| e.0).collect::<Vec<_>>(),
+            [10, 20, 30, 40]
+        );
+        let mut expected = evaluations[0];
+        for e in &evaluations[1..] {
+            if e.1 > expected.1 || (e.1 == expected.1 && e.2 < expected.2) {
+                expected = *e;
+            }
+        }
+        let best = BestRecord::read(&dir.path().join(BEST_DIR)).unwrap();
+        assert_eq!(best.updates, expected.0);
+        assert_eq!(best.success_rate, expected.1);
+        assert!((best.mean_mae.unwrap() - expected.2).abs() < 1e-12);
+        // Only the policy: no replay, no loop state; and `best/` is no resumable checkpoint.
+        let best_dir = dir.path().join(BEST_DIR);
+        assert!(!best_dir.join(REPLAY_FILE).exists() && !best_dir.join(LOOP_FILE).exists());
+        assert_eq!(
+            latest_checkpoint(dir.path()),
+            Some(dir.path().join("step-000000040"))
+        );
+        let final_ckpt = dir.path().join("step-000000040");
+        assert!(checkpoint_is_final(&final_ckpt, &cfg).unwrap());
+        assert!(!checkpoint_is_final(&dir.path().join("step-000000020"), &cfg).unwrap());
+        // A run interrupted after step 20 (its later checkpoints lost, `best/` perhaps newer)
+        // resumes to the same best as the uninterrupted run.
+        let resumed = tempfile::tempdir().unwrap();
+        copy_dir(dir.path(), resumed.path());
+        std::fs::remove_dir_all(resumed.path().join("step-000000040")).unwrap();
+        let mut algo = small_bc(77);
+        let again = Trainer {
+            config: cfg.clone(),
+            algo: &mut algo,
+            sink: &mut Memory(vec![]),
+            checkpoint_dir: Some(resumed.path().to_path_buf()),
+            progress: &mut |_, _| true,
+            actors: None,
+        }
+        .run(
+            Some(&dataset),
+            None,
+            Some(&resumed.path().join("step-000000020")),
+        )
+        .unwrap();
+        assert_eq!(again, plain);
+        assert_eq!(
+            BestRecord::read(&resumed.path().join(BEST_DIR)).unwrap(),
+            best
+        );
+        // What a resume keeps of a recorded best: one from before the resumed checkpoint; a
+        // newer one is removed (that part is trained again), and so is any on a fresh start.
+        let keep = |resuming: bool, updates: u64| {
+            let mut algo = small_bc(78);
+            Trainer {
+                config: config(),
+                algo: &mut algo,
+                sink: &mut Memory(vec![]),
+                checkpoint_dir: Some(resumed.path().to_path_buf()),
+                progress: &mut |_, _| true,
+                actors: None,
+            }
+            .previous_best(resuming, updates)
+            .unwrap()
+        };
+        assert_eq!(keep(true, best.updates).as_ref(), Some(&best));
+        assert_eq!(keep(true, best.updates - 1), None);
+        assert!(!resumed.path().join(BEST_DIR).exists());
+        copy_dir(&dir.path().join(BEST_DIR), &resumed.path().join(BEST_DIR));
+        assert_eq!(keep(false, 40), None);
+        assert!(!resumed.path().join(BEST_DIR).exists());
+        // The best policy acts as the algorithm did when it was evaluated: the same actions as
+        // the step checkpoint of that update count, when there is one.
+        if best.updates.is_multiple_of(cfg.checkpoint_every) {
+            let obs = [0.1f32; 18];
+            let mut a = small_bc(11);
+            let mut b = small_bc(12);
+            a.load(&best_dir).unwrap();
+            b.load(&dir.path().join(format!("step-{:09}", best.updates)))
+                .unwrap();
+            let (mut x, mut y) = ([0.0f32; 4], [0.0f32; 4]);
+            a.act(&obs, &mut x, &mut seeded(0), false).unwrap();
+            b.act(&obs, &mut y, &mut seeded(0), false).unwrap();
+            assert_eq!(x, y);
+        }
+    }
+
+    fn copy_dir(from: &Path, to: &Path) {
+        std::fs::create_dir_all(to).unwrap();
+        for entry in std::fs::read_dir(from).unwrap() {
+            let path = entry.unwrap().path();
+            let target = to.join(path.file_name().unwrap());
+            if path.is_dir() {
+                copy_dir(&path, &target);
+            } else {
+                std::fs::copy(&path, &target).unwrap();
+            }
+        }
+    }
+
+    #[test]
+    fn the_rule_for_a_new_best() {
+        let report = |success_rate: f64, mae: f64| {
+            let mut r: EvalReport = serde_json::from_value(serde_json::json!({
+                "trials": 4, "success_rate": success_rate,
+                "theta": {"mae": 0.0, "msse": null, "in_bounds": 0.0, "unsteady": 1.0,
+                          "rise_time": null, "settling_time": null, "u_mean": 0.0,
+                          "u_variation": 0.0, "u_variation_per_sample": 0.0},
+                "phi": {"mae": 0.0, "msse": null, "in_bounds": 0.0, "unsteady": 1.0,
+                        "rise_time": null, "settling_time": null, "u_mean": 0.0,
+                        "u_variation": 0.0, "u_variation_per_sample": 0.0}
+            }))
+            .unwrap();
+            (r.theta.mae, r.phi.mae) = (mae, mae);
+            BestRecord {
+                updates: 0,
+                env_steps: 0,
+                success_rate,
+                mean_mae: BestRecord::mean_mae_of(&r),
+                report: r,
+            }
+        };
+        assert!(report(0.5, 0.9).beats(&report(0.4, 0.1)));
+        assert!(!report(0.4, 0.1).beats(&report(0.5, 0.9)));
+        assert!(report(0.5, 0.1).beats(&report(0.5, 0.2)));
+        assert!(
+            !report(0.5, 0.2).beats(&report(0.5, 0.2)),
+            "a tie keeps the earlier"
+        );
+        assert!(report(0.5, 0.2).beats(&report(0.5, f64::NAN)));
+        assert!(!report(0.5, f64::NAN).beats(&report(0.5, 0.2)));
     }
 
     /// A hub that plays a remote actor: each call steps its own env with the run's policy and

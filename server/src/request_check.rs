@@ -7,7 +7,8 @@
 //!   handler ([`LocalSession`]) on a server with small limits;
 //! - [`learner_input`]: bytes as a `gyro.learner.v1` request (protobuf) or as the HTTP API's JSON
 //!   run spec, through the same conversion and [`spec::plan`] that `StartRun` / `POST /api/runs`
-//!   use before any run exists.
+//!   use before any run exists, or an `ActRequest` through Act's checks that need no run
+//!   ([`serving::check_act`]).
 //!
 //! Every input must come back as a value: an error is a fine answer, a panic is a bug. Besides
 //! not panicking, the functions assert the contract's invariants (a response per request with
@@ -22,6 +23,8 @@ use gyro_proto::sim::v1 as spb;
 use gyro_sim::OBS_DIM;
 use prost::Message;
 
+use crate::learner_service::error::ApiError;
+use crate::learner_service::serving;
 use crate::learner_service::spec::{self, RunSpec};
 use crate::sim_service::{step_message_bytes, LocalSession, SimConfig};
 
@@ -222,9 +225,10 @@ fn check_plan(spec: &RunSpec, outcome: &mut Outcome) {
 }
 
 /// One learner input. The first byte picks the decoder: 0 → a `StartRunRequest` (protobuf), as
-/// gRPC `StartRun` handles it; 1 → an HTTP `POST /api/runs` JSON body; otherwise one of the
-/// other request messages (`StopRun`, `GetRun`, `ListRuns`, `WatchRun`, `GetPolicy`), whose
-/// only validation is decoding (ids are looked up, not parsed).
+/// gRPC `StartRun` handles it; 1 → an HTTP `POST /api/runs` JSON body; 7 → an `ActRequest`,
+/// through Act's checks that need no run (the `checkpoint` choice, observations, explore);
+/// otherwise one of the other request messages (`StopRun`, `GetRun`, `ListRuns`, `WatchRun`,
+/// `GetPolicy`), whose only validation is decoding (ids are looked up, not parsed).
 pub fn learner_input(data: &[u8]) -> Outcome {
     let mut outcome = Outcome::default();
     let Some((&mode, body)) = data.split_first() else {
@@ -247,6 +251,23 @@ pub fn learner_input(data: &[u8]) -> Outcome {
                 assert!(!e.to_string().is_empty());
                 outcome.undecodable += 1
             }
+        },
+        7 => match lpb::ActRequest::decode(body) {
+            Ok(req) => {
+                let checked = serving::PolicyChoice::parse(&req.checkpoint)
+                    .and_then(|choice| serving::check_act(choice, req.explore, &req.observations));
+                match checked {
+                    Ok(()) => outcome.accepted += 1,
+                    Err(e) => {
+                        assert!(
+                            matches!(e, ApiError::Invalid(_)) && !e.message().is_empty(),
+                            "bad Act input is INVALID_ARGUMENT with a message: {e:?}"
+                        );
+                        outcome.rejected += 1;
+                    }
+                }
+            }
+            Err(_) => outcome.undecodable += 1,
         },
         m => {
             let decoded = match m {
@@ -414,5 +435,25 @@ pub fn learner_seeds() -> Vec<Vec<u8>> {
         vec![2, 10, 3, b'a', b'b', b'c'],
         vec![5, 10, 1, b'x', 16, 7, 24, 1],
         vec![6, 10, 1, b'x', 16, 200, 1],
+        act(vec![0.5; 18], "", false),
+        act(vec![0.5; 9], "best", true),
+        act(vec![f32::NAN; 9], "latest", false),
+        act(vec![0.0; 10], "live", true),
+        act(vec![0.1; 9], "newest", false),
     ]
+}
+
+/// A mode-7 seed: an `ActRequest`.
+fn act(observations: Vec<f32>, checkpoint: &str, explore: bool) -> Vec<u8> {
+    let mut v = vec![7u8];
+    v.extend(
+        lpb::ActRequest {
+            run_id: "run-1".into(),
+            observations,
+            explore,
+            checkpoint: checkpoint.into(),
+        }
+        .encode_to_vec(),
+    );
+    v
 }

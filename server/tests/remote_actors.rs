@@ -248,12 +248,14 @@ async fn an_actor_feeds_a_remote_run_to_completion_and_bad_input_is_refused() {
     assert_eq!(tb_sizes, sizes);
     assert!(scalars.iter().any(|s| s.0 == "eval/success_rate"));
 
-    // Act and PushTransitions on a finished run: FAILED_PRECONDITION.
+    // Act with the live policy and PushTransitions on a finished run: FAILED_PRECONDITION
+    // (its checkpoints still act: server/tests/serving.rs).
     let e = c
         .act(pb::ActRequest {
             run_id: a.id.clone(),
             observations: vec![0.0; 9],
             explore: false,
+            checkpoint: "live".into(),
         })
         .await
         .unwrap_err();
@@ -273,6 +275,7 @@ async fn an_actor_feeds_a_remote_run_to_completion_and_bad_input_is_refused() {
         run_id: id.into(),
         observations: obs,
         explore: true,
+        checkpoint: String::new(),
     };
     let ok = c.act(act(&r.id, vec![0.0; 27])).await.unwrap().into_inner();
     assert_eq!(ok.actions.len(), 6);

@@ -3,7 +3,10 @@
 //! `gyro-server learner` on loopback.
 //!
 //! - Runs: starts a run with the page's own form, sees it in the runs table, sees the loss chart
-//!   gain points while the run trains, and stops it with the Stop button.
+//!   gain points while the run trains, and stops it with the Stop button. Then trains a short
+//!   run to the end and opens its controller card: the evaluation table, the classical
+//!   baselines, the step response drawn from the served policy (`dashboard-controller.png`), and
+//!   the Export button's ONNX file (fetched from the page: 200, non-empty, named RUN-ALGO-N).
 //! - Sweeps: composes a small sweep (2 algorithms × 2 seeds, a few hundred tiny offline updates)
 //!   with the New sweep form, sees a 400 that names the bad entry, starts it, sees it in the
 //!   sweeps list, opens it, waits until it has finished and the comparison table's cells are
@@ -19,7 +22,7 @@
 //!
 //! The page exposes what the tests read as data attributes: each chart's `<canvas>` has
 //! `data-points` (points drawn) and `data-draws`; each run row has `data-id`, `data-status` and
-//! `data-step`; each sweep row `data-id` and `data-status`; the open sweep's pane `data-id` and
+//! `data-step`; the controller card `data-id` and `data-state`, its tables `data-rows`; each sweep row `data-id` and `data-status`; the open sweep's pane `data-id` and
 //! `data-status`; its comparison table `data-methods` and `data-rows` (methods whose success cell
 //! is filled), each row `data-metric` and each cell `data-method`.
 
@@ -266,6 +269,99 @@ async fn drive_run(c: &Client, url: &str) {
     })
     .await;
     assert_eq!(end, "stopped", "stopped before its 50 000 updates");
+
+    drive_controller_card(c).await;
+}
+
+/// A short run trained to the end from the form, then its controller card: the evaluation
+/// table, the classical baselines, the step response drawn from the served policy, and the
+/// Export button's file.
+async fn drive_controller_card(c: &Client) {
+    set_field(c, "offline_steps", "300").await;
+    set_field(
+        c,
+        "settings",
+        "hidden=16x2 batch_size=16 dataset_episodes=20 log_every=10 eval_every=100 \
+         eval_trials=2 final_eval_trials=4",
+    )
+    .await;
+    let before = text(c, "#new-run-msg").await.unwrap_or_default();
+    click(c, "#new-run button[type=submit]").await;
+    let id = eventually(
+        Duration::from_secs(20),
+        "the second run to start",
+        || async {
+            text(c, "#new-run-msg")
+                .await
+                .filter(|m| *m != before)
+                .and_then(|m| m.strip_prefix("started ").map(str::to_string))
+        },
+    )
+    .await;
+    let row = format!("#runs tr[data-id='{id}']");
+    eventually(
+        Duration::from_secs(120),
+        "the second run to finish",
+        || async {
+            let status = attr(c, &row, "data-status").await?;
+            assert!(status != "failed" && status != "stopped", "{id} {status}");
+            (status == "finished").then_some(())
+        },
+    )
+    .await;
+    click(c, &row).await;
+    eventually(Duration::from_secs(30), "the controller card", || async {
+        let card = c.find(Locator::Id("controller")).await.ok()?;
+        let shown = card.is_displayed().await.ok()?;
+        let state = card.attr("data-state").await.ok()??;
+        assert_ne!(state, "error", "{:?}", text(c, "#ctl-msg").await);
+        (shown && card.attr("data-id").await.ok()?? == id && state == "ready").then_some(())
+    })
+    .await;
+    let rows = number(c, "#ctl-eval", "data-rows").await.unwrap_or(0);
+    assert!(rows >= 5, "evaluation rows: {rows}");
+    let title = text(c, "#ctl-title").await.unwrap_or_default();
+    assert!(
+        title.contains("checkpoint") && title.contains("updates"),
+        "{title}"
+    );
+    let baselines = number(c, "#ctl-baselines", "data-rows").await.unwrap_or(0);
+    assert_eq!(baselines, 3, "fl, pid and fl-i");
+    let points = eventually(Duration::from_secs(10), "step-response points", || async {
+        number(c, "#c-step", "data-points").await.filter(|&n| n > 0)
+    })
+    .await;
+    assert_eq!(
+        points,
+        2 * 441,
+        "θ and φ over the step scenario's 441 samples"
+    );
+    // The Export button's file: fetched from the page, as the browser downloads it.
+    let href = attr(c, "#ctl-export", "href")
+        .await
+        .expect("an export link");
+    assert!(href.contains(&format!("/api/runs/{id}/export")), "{href}");
+    let file = c
+        .execute(
+            "return fetch(arguments[0]).then(async (r) => ({status: r.status, \
+             type: r.headers.get('content-type'), disposition: r.headers.get('content-disposition'), \
+             size: (await r.arrayBuffer()).byteLength}));",
+            vec![serde_json::json!(href)],
+        )
+        .await
+        .expect("the export from the page's origin");
+    assert_eq!(file["status"], 200, "{file}");
+    assert_eq!(file["type"], "application/octet-stream", "{file}");
+    assert!(file["size"].as_u64().unwrap_or(0) > 1000, "{file}");
+    let disposition = file["disposition"].as_str().unwrap_or_default();
+    assert!(
+        disposition.contains(&format!("{id}-bc-")) && disposition.ends_with(".onnx\""),
+        "{disposition}"
+    );
+    eprintln!("controller card of {id}: {rows} evaluation rows, {points} step points, {file}");
+    c.set_window_size(1440, 2000).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(600)).await;
+    screenshot(c, "dashboard-controller.png").await;
 }
 
 async fn drive_sweep(c: &Client, url: &str) {

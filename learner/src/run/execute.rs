@@ -6,8 +6,10 @@
 //!
 //! A run directory holds `run.json` (the spec, the algorithm and every setting: enough to rebuild
 //! the run and load its checkpoints), `metrics.jsonl` (one event per line: key, value, step,
-//! time), `checkpoints/step-N/`, `report.json` (the `eval --json` schema), `report.md` (the spec §9
-//! table), `learning_curve.svg` and `step_response.svg`; the caller adds its TensorBoard files.
+//! time), `checkpoints/step-N/` (exact, for resuming), `checkpoints/best/` (the best evaluation's
+//! policy, for serving: [`super::checkpoints`]), `report.json` (the `eval --json` schema),
+//! `report.md` (the spec §9 table), `learning_curve.svg` and `step_response.svg`; the caller adds
+//! its TensorBoard files.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};

@@ -429,15 +429,37 @@ impl Learner for LearnerService {
     ) -> Result<Response<pb::ActResponse>, Status> {
         self.count();
         let req = request.into_inner();
-        let port = self.port(&req.run_id).await?;
-        let acted = port
-            .act(req.observations, req.explore)
+        let served = self
+            .manager
+            .act(&req.run_id, req.observations, req.explore, &req.checkpoint)
             .await
             .map_err(|e| self.rejected(e))?;
         Ok(Response::new(pb::ActResponse {
             run_id: req.run_id,
-            actions: acted.actions,
-            policy_version: acted.version,
+            actions: served.actions,
+            policy_version: served.updates,
+            checkpoint: served.checkpoint.to_string(),
+            success_rate: served.success_rate,
+        }))
+    }
+
+    async fn export_policy(
+        &self,
+        request: Request<pb::ExportPolicyRequest>,
+    ) -> Result<Response<pb::ExportPolicyResponse>, Status> {
+        self.count();
+        let req = request.into_inner();
+        let file = self
+            .blocking(move |m| m.export_policy(&req.run_id, &req.checkpoint, &req.format))
+            .await?;
+        Ok(Response::new(pb::ExportPolicyResponse {
+            model: file.bytes,
+            format: file.format.to_string(),
+            checkpoint: file.checkpoint.to_string(),
+            updates: file.updates,
+            algo: file.algo,
+            metadata_json: file.metadata.to_string(),
+            file_name: file.file_name,
         }))
     }
 

@@ -11,7 +11,12 @@
 //! | `POST /api/runs` | body: a run spec (JSON) → 201 and the RUN |
 //! | `GET /api/runs/{id}` | the RUN |
 //! | `POST /api/runs/{id}/stop` | stops it (waits up to 10 s) → the RUN |
-//! | `POST /api/runs/{id}/act` | Act: body `{"observations":[N×9 numbers],"explore":false}` → `{"run_id","actions":[N×2],"policy_version"}` (no token needed) |
+//! | `POST /api/runs/{id}/act?checkpoint=C` | Act: body `{"observations":[N×9 numbers],"explore":false,"checkpoint":C}` → `{"run_id","actions":[N×2],"policy_version","checkpoint","success_rate"}` (no token needed). C (query or body, optional): `live` (a running run's current policy), `best` (the best evaluation's checkpoint, else the latest), `latest`; absent: live while the run runs, else best. `checkpoint` in the answer says which acted, `policy_version` its update count, `success_rate` a checkpoint's evaluation (null when unknown or live) |
+//! | `GET /api/runs/{id}/export?format=onnx&checkpoint=best\|latest` | ExportPolicy: the ONNX file (`application/octet-stream`, `Content-Disposition: attachment; filename="RUNID-ALGO-UPDATES.onnx"`, headers `X-Gyro-Checkpoint`, `X-Gyro-Updates`) |
+//! | `GET /api/runs/{id}/controller` | the controller card: `{"run_id","best","latest","latest_evaluation"}` — each checkpoint `{"checkpoint","updates","success_rate","report"}` or null, the newest evaluation `{"step","metrics":{"eval/…":value}}` or null |
+//! | `GET /api/runs/{id}/rollout?scenario=step&checkpoint=best\|latest` | a scenario episode driven by the served checkpoint policy: `{"run_id","scenario","checkpoint","updates","success_rate","trajectory":{"t","theta",…}}` (the trajectory as `gyro-server rollout` prints it) |
+//! | `GET /api/baselines?run=ID` or `?randomization=P&trials=N` | the classical controllers (fl, pid, fl-i) on the evaluation protocol of a run's environment or of a randomization preset (default none; trials default 200): `{"randomization","run_id","trials","seed","baselines":[{"controller","description","report"}]}` |
+//! | `GET /api/serving` | the policy cache: `{"bound_bytes","cached_policies","cached_bytes","loads","load_failures","hits","evictions","invalidations","requests","rows","batches"}` |
 //! | `POST /api/runs/{id}/transitions` | one PushTransitions batch: body `{"observations","actions","rewards","next_observations","terminals","truncations"}` (flags as 0/1 numbers) → `{"accepted","rejected","accepted_batches","rejected_batches","errors"}` |
 //! | `GET /api/runs/{id}/metrics?key=K[,K…]&after=SEQ&limit=N` | `{"run":ID,"events":[EVENT…]}` |
 //! | `GET /api/runs/{id}/events?after=SEQ&key=K[,K…]` | SSE: `run` events (the RUN, first, on every status change and last), `metric` events (an EVENT, SSE id = its sequence number; `Last-Event-ID` resumes after it), then `end` once the run is finished, failed or stopped |
@@ -40,7 +45,9 @@
 //! invalid spec, a bad query), 401 `unauthenticated` (a token is configured and a POST lacks
 //! `Authorization: Bearer TOKEN`), 403 `forbidden` (a POST from another origin: browsers send
 //! `Origin`, and pages elsewhere must not drive this server), 404 `not_found`, 409
-//! `failed_precondition` (stopping a finished run, acting on a run that is not running),
+//! `failed_precondition` (stopping a finished run, acting or exporting before the run's first
+//! checkpoint, `live` on a run that is not running), 500 for a damaged checkpoint (the message
+//! names the file),
 //! `cancelled` (the call's work was cut off by the server's shutdown), 413 (body over 1 MiB), 415 (a spec that is not `application/json`), 503
 //! `unavailable`, 500 `internal` (a bug or a storage failure; logged). The statuses and codes of
 //! the API's errors come from one mapping, [`ApiError::http_status`].
@@ -203,6 +210,11 @@ pub fn router(manager: Arc<Manager>, token: Token) -> Router {
         .route("/api/runs/{id}", get(get_run))
         .route("/api/runs/{id}/stop", post(stop_run))
         .route("/api/runs/{id}/act", post(act))
+        .route("/api/runs/{id}/export", get(export))
+        .route("/api/runs/{id}/controller", get(controller))
+        .route("/api/runs/{id}/rollout", get(rollout))
+        .route("/api/baselines", get(baselines))
+        .route("/api/serving", get(serving))
         .route("/api/runs/{id}/transitions", post(push_transitions))
         .route("/api/runs/{id}/metrics", get(metrics))
         .route("/api/runs/{id}/events", get(events))
@@ -416,29 +428,145 @@ struct ActBody {
     observations: Vec<f32>,
     #[serde(default)]
     explore: bool,
+    #[serde(default)]
+    checkpoint: Option<String>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CheckpointQuery {
+    checkpoint: Option<String>,
 }
 
 async fn act(
     State(state): State<AppState>,
     id: Result<Path<String>, PathRejection>,
+    query: Result<Query<CheckpointQuery>, QueryRejection>,
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Response, HttpError> {
     let Path(id) = id.map_err(path_rejection)?;
+    let Query(q) = query.map_err(query_rejection)?;
     let body: ActBody = json_body(body)?;
-    let port = match state.manager.active_port(&id) {
-        Some(p) => p,
-        None => {
-            let run = id.clone();
-            blocking(&state, move |m| m.port(&run)).await?
+    let checkpoint = match (q.checkpoint, body.checkpoint) {
+        (Some(a), Some(b)) if a.trim() != b.trim() => {
+            return Err(HttpError::invalid(format!(
+                "the query asks for checkpoint `{a}` and the body for `{b}`: give one"
+            )))
         }
+        (a, b) => a.or(b).unwrap_or_default(),
     };
-    let acted = port.act(body.observations, body.explore).await?;
+    let served = state
+        .manager
+        .act(&id, body.observations, body.explore, &checkpoint)
+        .await?;
     Ok(Json(json!({
         "run_id": id,
-        "actions": acted.actions,
-        "policy_version": acted.version,
+        "actions": served.actions,
+        "policy_version": served.updates,
+        "checkpoint": served.checkpoint,
+        "success_rate": served.success_rate,
     }))
     .into_response())
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ExportQuery {
+    format: Option<String>,
+    checkpoint: Option<String>,
+}
+
+async fn export(
+    State(state): State<AppState>,
+    id: Result<Path<String>, PathRejection>,
+    query: Result<Query<ExportQuery>, QueryRejection>,
+) -> Result<Response, HttpError> {
+    let Path(id) = id.map_err(path_rejection)?;
+    let Query(q) = query.map_err(query_rejection)?;
+    let file = blocking(&state, move |m| {
+        m.export_policy(
+            &id,
+            q.checkpoint.as_deref().unwrap_or(""),
+            q.format.as_deref().unwrap_or(""),
+        )
+    })
+    .await?;
+    let disposition = format!("attachment; filename=\"{}\"", file.file_name);
+    Ok((
+        [
+            (header::CONTENT_TYPE, "application/octet-stream".to_string()),
+            (header::CONTENT_DISPOSITION, disposition),
+            (
+                header::HeaderName::from_static("x-gyro-checkpoint"),
+                file.checkpoint.to_string(),
+            ),
+            (
+                header::HeaderName::from_static("x-gyro-updates"),
+                file.updates.to_string(),
+            ),
+        ],
+        file.bytes,
+    )
+        .into_response())
+}
+
+async fn controller(
+    State(state): State<AppState>,
+    id: Result<Path<String>, PathRejection>,
+) -> Result<Response, HttpError> {
+    let Path(id) = id.map_err(path_rejection)?;
+    let card = blocking(&state, move |m| m.controller(&id)).await?;
+    Ok(Json(card).into_response())
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RolloutQuery {
+    scenario: Option<String>,
+    checkpoint: Option<String>,
+}
+
+async fn rollout(
+    State(state): State<AppState>,
+    id: Result<Path<String>, PathRejection>,
+    query: Result<Query<RolloutQuery>, QueryRejection>,
+) -> Result<Response, HttpError> {
+    let Path(id) = id.map_err(path_rejection)?;
+    let Query(q) = query.map_err(query_rejection)?;
+    let episode = state
+        .manager
+        .rollout(
+            &id,
+            q.scenario.as_deref().unwrap_or("step"),
+            q.checkpoint.as_deref().unwrap_or(""),
+        )
+        .await?;
+    Ok(Json(episode).into_response())
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct BaselinesQuery {
+    run: Option<String>,
+    randomization: Option<String>,
+    trials: Option<usize>,
+}
+
+async fn baselines(
+    State(state): State<AppState>,
+    query: Result<Query<BaselinesQuery>, QueryRejection>,
+) -> Result<Response, HttpError> {
+    let Query(q) = query.map_err(query_rejection)?;
+    let trials = q.trials.unwrap_or(gyro_sim::eval::DEFAULT_TRIALS);
+    let table = blocking(&state, move |m| {
+        m.baselines(q.run.as_deref(), q.randomization.as_deref(), trials)
+    })
+    .await?;
+    Ok(Json(table).into_response())
+}
+
+async fn serving(State(state): State<AppState>) -> Response {
+    Json(state.manager.serving.view()).into_response()
 }
 
 #[derive(Deserialize)]
@@ -698,6 +826,70 @@ async fn prometheus(State(state): State<AppState>) -> Result<Response, HttpError
         ),
     ] {
         metric(name, "counter", help, plain(v.load(Ordering::Relaxed)));
+    }
+    let cache = m.serving.view();
+    for (name, help, v) in [
+        (
+            "gyro_policy_cache_loads_total",
+            "Checkpoint policies loaded for Act.",
+            cache.loads,
+        ),
+        (
+            "gyro_policy_cache_load_failures_total",
+            "Checkpoint policies that failed to load (damaged files, another version).",
+            cache.load_failures,
+        ),
+        (
+            "gyro_policy_cache_hits_total",
+            "Act requests served by an already loaded (or loading) policy.",
+            cache.hits,
+        ),
+        (
+            "gyro_policy_cache_evictions_total",
+            "Policies unloaded to stay within --policy-cache.",
+            cache.evictions,
+        ),
+        (
+            "gyro_policy_cache_invalidations_total",
+            "Policies unloaded because a newer best or latest checkpoint replaced them.",
+            cache.invalidations,
+        ),
+        (
+            "gyro_serving_requests_total",
+            "Act requests answered from checkpoints.",
+            cache.requests,
+        ),
+        (
+            "gyro_serving_rows_total",
+            "Observation rows in them.",
+            cache.rows,
+        ),
+        (
+            "gyro_serving_batches_total",
+            "Forward passes that answered them (concurrent requests share one).",
+            cache.batches,
+        ),
+    ] {
+        metric(name, "counter", help, plain(v));
+    }
+    for (name, help, v) in [
+        (
+            "gyro_policy_cache_policies",
+            "Checkpoint policies loaded now.",
+            cache.cached_policies as u64,
+        ),
+        (
+            "gyro_policy_cache_bytes",
+            "Their checkpoint files' size.",
+            cache.cached_bytes,
+        ),
+        (
+            "gyro_policy_cache_bound_bytes",
+            "The cache's bound (--policy-cache).",
+            cache.bound_bytes,
+        ),
+    ] {
+        metric(name, "gauge", help, plain(v));
     }
     metric(
         "gyro_watchers",

@@ -12,6 +12,8 @@
 //! | `run_thread.rs` | a run's thread: preparing, training, reports, how it ended; the metric sink |
 //! | `watch.rs` | following a run (backlog, then live events) and waiting for it to settle |
 //! | `policy.rs` | GetPolicy: the latest checkpoint's files |
+//! | `serving.rs` | Act on any run with a checkpoint: the policy cache and its batching workers |
+//! | `card.rs` | the dashboard's controller card: ExportPolicy, rollouts, classical baselines |
 //! | `sweeps.rs` | sweeps: start / get / list / stop, and the reports of external sweeps' workers |
 //! | `views.rs` | [`RunView`]: a run as both APIs show it |
 //! | `error.rs` | [`ApiError`], the errors every method returns |
@@ -44,6 +46,7 @@ use tokio::sync::{broadcast, watch};
 
 use super::actors::RunPort;
 use super::error::ApiError;
+use super::serving::PolicyCache;
 use super::spec::{self, RunSpec};
 use super::store::{RunRow, Status, Store, StoredEvent};
 use super::views::Notice;
@@ -77,6 +80,8 @@ pub struct ManagerConfig {
     /// `--sim URL…`: online phases step on these simulator servers (`RemoteEnv`); empty: in
     /// process (`LocalEnv`).
     pub sim: Vec<String>,
+    /// `--policy-cache`: bytes of checkpoint policies kept loaded for Act ([`PolicyCache`]).
+    pub policy_cache_bytes: u64,
 }
 
 /// A run that has a thread.
@@ -114,6 +119,10 @@ pub struct Manager {
     pub(super) me: Weak<Manager>,
     /// Runs that were interrupted (status `running`) when this server started.
     resumed: Vec<String>,
+    /// Checkpoint policies loaded for Act.
+    pub serving: PolicyCache,
+    /// The classical baselines' evaluations, by environment (see `card.rs`).
+    pub(super) baselines: Mutex<HashMap<String, serde_json::Value>>,
 }
 
 pub(super) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -156,7 +165,6 @@ impl Manager {
         }
         let manager = Arc::new_cyclic(|me| Manager {
             store,
-            config,
             state: Mutex::new(State {
                 queue: interrupted.iter().chain(&queued).cloned().collect(),
                 ..State::default()
@@ -168,6 +176,9 @@ impl Manager {
             started: Instant::now(),
             me: me.clone(),
             resumed: interrupted.clone(),
+            serving: PolicyCache::new(config.policy_cache_bytes),
+            baselines: Mutex::new(HashMap::new()),
+            config,
         });
         manager
             .counters
@@ -357,8 +368,9 @@ impl Manager {
         lock(&self.state).active.get(id).map(|a| a.port.clone())
     }
 
-    /// The channel to a running run's thread, or why there is none: an unknown or malformed id,
-    /// or a run that is not running. Blocking (reads the store when the run is not running).
+    /// The channel to a running run's thread (PushTransitions), or why there is none: an unknown
+    /// or malformed id, or a run that is not running. Blocking (reads the store when the run is
+    /// not running).
     pub fn port(&self, id: &str) -> Result<RunPort, ApiError> {
         if let Some(p) = self.active_port(id) {
             return Ok(p);
@@ -367,8 +379,8 @@ impl Manager {
         match self.active_port(id) {
             Some(p) => Ok(p),
             None => Err(ApiError::Conflict(format!(
-                "run {id} is {}; only a running run acts and takes transitions (GetPolicy serves \
-                 its latest checkpoint)",
+                "run {id} is {}; only a running run takes transitions (its checkpoints act: \
+                 Act with checkpoint best or latest)",
                 row.status.as_str()
             ))),
         }

@@ -9,6 +9,8 @@
 //! | [`run_thread`] | a run's thread: preparing and training it, its reports, its metric sink |
 //! | [`watch`] | following a run (WatchRun, SSE): stored backlog, then live events |
 //! | [`policy`] | GetPolicy: the latest checkpoint's files |
+//! | [`serving`] | Act on any run with a checkpoint: the memory-bounded policy cache, batching workers |
+//! | [`card`] | the dashboard's controller card: ExportPolicy (ONNX), step-response rollouts, classical baselines |
 //! | [`sweeps`] | sweeps of many runs: start, get (with the comparison), list, stop; external workers' reports |
 //! | [`views`] | a run as both APIs show it |
 //! | [`error`] | [`ApiError`](error::ApiError) and its one mapping to gRPC statuses and HTTP codes |
@@ -24,12 +26,14 @@
 
 pub mod actors;
 pub mod auth;
+pub mod card;
 pub mod error;
 pub mod grpc;
 pub mod http;
 pub mod manager;
 pub mod policy;
 pub mod run_thread;
+pub mod serving;
 pub mod spec;
 pub mod store;
 pub mod sweeps;
@@ -89,6 +93,17 @@ pub struct LearnerArgs {
         value_delimiter = ','
     )]
     pub sim: Vec<String>,
+    /// Memory bound of the policies Act keeps loaded from checkpoints (finished runs, or
+    /// `checkpoint` best/latest): each is charged its checkpoint's algorithm files, and the least
+    /// recently used are unloaded past the bound. A size: 256MiB, 64KiB, 1GiB, bytes.
+    #[arg(
+        long,
+        env = "GYRO_POLICY_CACHE",
+        value_name = "SIZE",
+        default_value = "256MiB",
+        value_parser = serving::parse_bytes
+    )]
+    pub policy_cache: u64,
 }
 
 /// The addresses a started server listens on.
@@ -107,6 +122,7 @@ pub async fn bind(
         data_dir: args.data.clone(),
         max_runs: args.max_runs,
         sim: args.sim.clone(),
+        policy_cache_bytes: args.policy_cache,
     };
     let manager = tokio::task::spawn_blocking(move || Manager::open(config))
         .await

@@ -5,6 +5,7 @@
 use super::error::ApiError;
 use super::manager::Manager;
 use gyro_learner::run::checkpoint_step;
+use gyro_learner::run::checkpoints::policy_files;
 use gyro_learner::run::RunFile;
 use gyro_learner::train::latest_checkpoint;
 
@@ -41,24 +42,10 @@ impl Manager {
         if out.unchanged {
             return Ok(out);
         }
-        let mut stack = vec![ckpt.clone()];
-        while let Some(d) = stack.pop() {
-            for entry in std::fs::read_dir(&d).map_err(ApiError::internal)? {
-                let path = entry.map_err(ApiError::internal)?.path();
-                let rel = path
-                    .strip_prefix(&ckpt)
-                    .map_err(ApiError::internal)?
-                    .to_string_lossy()
-                    .replace('\\', "/");
-                if path.is_dir() {
-                    stack.push(path);
-                } else if rel != "replay.safetensors" && rel != "loop.json" {
-                    out.files
-                        .push((rel, std::fs::read(&path).map_err(ApiError::internal)?));
-                }
-            }
+        for (name, path) in policy_files(&ckpt).map_err(ApiError::internal)? {
+            out.files
+                .push((name, std::fs::read(&path).map_err(ApiError::internal)?));
         }
-        out.files.sort_by(|a, b| a.0.cmp(&b.0));
         Ok(out)
     }
 }

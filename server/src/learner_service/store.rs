@@ -581,6 +581,19 @@ impl Store {
         Ok(rows.collect::<rusqlite::Result<_>>()?)
     }
 
+    /// The `eval/…` events of a run's newest evaluation (the step of its newest
+    /// `eval/success_rate`), in order; none before its first evaluation.
+    pub fn latest_eval(&self, id: &str) -> anyhow::Result<Vec<StoredEvent>> {
+        let conn = lock(&self.read);
+        let mut stmt = conn.prepare_cached(
+            "SELECT seq, key, value, step, time FROM metrics WHERE run_id = ?1 \
+             AND key LIKE 'eval/%' AND step = (SELECT step FROM metrics WHERE run_id = ?1 \
+             AND key = 'eval/success_rate' ORDER BY seq DESC LIMIT 1) ORDER BY seq",
+        )?;
+        let rows = stmt.query_map(params![id], event_row)?;
+        Ok(rows.collect::<rusqlite::Result<_>>()?)
+    }
+
     /// The newest value of every (run, key): `(run id, key, value)`.
     pub fn latest_values(&self) -> anyhow::Result<Vec<(String, String, Option<f64>)>> {
         let conn = lock(&self.read);

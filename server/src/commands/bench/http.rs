@@ -104,7 +104,7 @@ pub fn summarize(mut ns: Vec<u64>, errors: u64, seconds: f64) -> LatencySummary 
 }
 
 /// `http://HOST:PORT[/]` → a loopback socket address; anything else is an error.
-fn loopback_target(url: &str) -> anyhow::Result<SocketAddr> {
+pub(super) fn loopback_target(url: &str) -> anyhow::Result<SocketAddr> {
     let rest = url
         .strip_prefix("http://")
         .with_context(|| format!("--url must start with http:// (got {url})"))?;
@@ -138,9 +138,9 @@ fn loopback_target(url: &str) -> anyhow::Result<SocketAddr> {
     Ok(addr)
 }
 
-type Sender = hyper::client::conn::http1::SendRequest<Full<Bytes>>;
+pub(super) type Sender = hyper::client::conn::http1::SendRequest<Full<Bytes>>;
 
-async fn connect(addr: SocketAddr) -> anyhow::Result<Sender> {
+pub(super) async fn connect(addr: SocketAddr) -> anyhow::Result<Sender> {
     let stream = tokio::net::TcpStream::connect(addr)
         .await
         .with_context(|| format!("cannot connect to {addr}"))?;
@@ -153,7 +153,7 @@ async fn connect(addr: SocketAddr) -> anyhow::Result<Sender> {
 }
 
 /// One request; returns the status and the body.
-async fn request(
+pub(super) async fn request(
     sender: &mut Sender,
     addr: SocketAddr,
     method: &str,

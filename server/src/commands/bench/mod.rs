@@ -1,4 +1,5 @@
-//! `bench`: throughput measurements that print a table or JSON (never timed inside tests).
+//! `bench`: throughput measurements that print a table or JSON (never timed inside tests):
+//! `sim`, `learner` (here), `http` ([`http`]) and `act` ([`act`]: serving latency).
 
 use gyro_learner::algos::registry;
 use std::time::{Duration, Instant};
@@ -10,6 +11,7 @@ use gyro_sim::{BatchEnv, EnvConfig, ACT_DIM};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
+pub mod act;
 pub mod http;
 
 #[derive(Subcommand, Debug)]
@@ -21,6 +23,9 @@ pub enum BenchCommand {
     /// A bounded load test of a learner's HTTP API on loopback: requests/s and latency
     /// percentiles of GET /api/runs, /api/runs/{id}, /metrics and /healthz.
     Http(http::HttpBenchArgs),
+    /// Latency and throughput of a learner's Act (REST or gRPC) on loopback: p50/p90/p99/max,
+    /// requests/s and rows/s.
+    Act(act::ActBenchArgs),
 }
 
 #[derive(Args, Debug)]
@@ -97,6 +102,7 @@ pub fn run(cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Sim(args) => sim(args),
         BenchCommand::Learner(args) => learner(args),
         BenchCommand::Http(args) => http::run(args),
+        BenchCommand::Act(args) => act::run(args),
     }
 }
 
