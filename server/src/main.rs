@@ -3,7 +3,8 @@
 use clap::{Parser, Subcommand};
 // The commands live in the library (src/lib.rs), which the fuzz targets and tests link too.
 use gyro_server::commands::{
-    algorithms, bench, compare, dataset, eval, health, rollout, sweep, train, up,
+    act, algorithms, baselines, bench, card, compare, dataset, eval, export, health, rollout,
+    sweep, train, up,
 };
 use gyro_server::util::logging::{self, LogFormat};
 use gyro_server::{learner_service, sim_service};
@@ -38,6 +39,9 @@ enum Command {
     Rollout(rollout::RolloutArgs),
     /// Evaluate a controller with the evaluation protocol (200 seeded trials) and print the metrics.
     Eval(eval::EvalArgs),
+    /// Evaluate every classical controller (fl, pid, fl-i) on the nominal model and under
+    /// `report` and `original-code` randomization, as one table.
+    Baselines(baselines::BaselinesArgs),
     /// Generate an offline dataset (fl-expert, fl-noisy, random, mixed) as a safetensors file.
     Dataset(dataset::DatasetArgs),
     /// Serve the batched simulator over gRPC (gyro.sim.v1.Simulator, with health and reflection).
@@ -57,6 +61,13 @@ enum Command {
     /// Measure throughput.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Export a trained run's deterministic policy as an ONNX file.
+    Export(export::ExportArgs),
+    /// Actions of a trained run's policy for observations given as JSON on stdin.
+    Act(act::ActArgs),
+    /// A trained run's controller for models/: the ONNX file and its card (JSON, Markdown, step
+    /// response) with its evaluation beside the classical controllers.
+    Card(card::CardArgs),
     /// Probe a running server's health (gRPC health service, HTTP /healthz): exit status 0 when
     /// healthy, 1 when not. For container health checks.
     Health(health::HealthArgs),
@@ -78,6 +89,7 @@ fn main() -> std::process::ExitCode {
         Command::Up(args) => up::run(args),
         Command::Rollout(args) => rollout::run(args),
         Command::Eval(args) => eval::run(args),
+        Command::Baselines(args) => baselines::run(args),
         Command::Bench(cmd) => bench::run(cmd),
         Command::Sim(args) => sim_service::run(args),
         Command::Learner(args) => learner_service::run(args),
@@ -86,6 +98,9 @@ fn main() -> std::process::ExitCode {
         Command::Sweep(args) => sweep::run(args),
         Command::Algorithms(args) => algorithms::run(args),
         Command::Compare(args) => compare::run(args),
+        Command::Export(args) => export::run(args),
+        Command::Act(args) => act::run(args),
+        Command::Card(args) => card::run(args),
         Command::Health(args) => return health::run(args),
     };
     match result {

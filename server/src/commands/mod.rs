@@ -8,18 +8,26 @@
 //! | `up` | [`up`] | the learner service with the in-process simulator and a default TRQAM run: everything on one machine |
 //! | `rollout` | [`rollout`] | one scenario episode with a controller, as JSON or CSV (and a plot) |
 //! | `eval` | [`eval`] | the evaluation protocol for a controller or a trained run directory |
+//! | `baselines` | [`baselines`] | every classical controller (fl, pid, fl-i) on the protocol, nominal and randomized; `--tune` reruns the gain search |
 //! | `dataset` | [`dataset`] | an offline dataset (presets fl-expert, fl-noisy, random, mixed) as safetensors |
 //! | `train` | [`train`] | one training run into a run directory, from a run spec (the learner service's orchestration) |
 //! | `sweep` | [`sweep`] | a whole sweep file on this machine (no server): its runs, then their comparison |
 //! | `compare` | [`compare`] | finished run directories beside the report's TD3 and FL columns, curves and plots |
-//! | `bench sim`, `bench learner`, `bench http` | [`bench`] (`bench/http.rs` for `http`) | throughput: environment steps, updates, and a learner's HTTP API under load |
+//! | `bench sim`, `bench learner`, `bench http`, `bench act` | [`bench`] (`bench/http.rs`, `bench/act.rs`) | throughput: environment steps, updates, a learner's HTTP API under load, and Act's latency (REST or gRPC) |
 //! | `health` | [`health`] | probe a server's gRPC health and/or `/healthz` (the container images' health check) |
+//! | `export` | [`export`] | a trained run's deterministic policy as an ONNX file |
+//! | `card` | [`card`] | a trained run's controller for `models/`: the ONNX file and its card, evaluated beside the classical controllers |
+//! | `act` | [`act`] | a trained run's native policy on JSON observations (the reference for exported files) |
 
+pub mod act;
 pub mod algorithms;
+pub mod baselines;
 pub mod bench;
+pub mod card;
 pub mod compare;
 pub mod dataset;
 pub mod eval;
+pub mod export;
 pub mod health;
 pub mod rollout;
 pub mod sweep;
