@@ -21,7 +21,7 @@ use gyro_proto::learner::v1::learner_client::LearnerClient;
 use gyro_sim::ACT_DIM;
 use serde::Serialize;
 
-use super::http::{connect, loopback_target, request, summarize, LatencySummary};
+use super::http::{connect, load_runtime, loopback_target, request, summarize, LatencySummary};
 
 /// Arguments of `gyro-server bench act`.
 #[derive(Args, Debug)]
@@ -222,29 +222,13 @@ async fn drive(
 
 /// `gyro-server bench act`.
 pub fn run(args: ActBenchArgs) -> anyhow::Result<()> {
-    if !(args.seconds.is_finite() && args.seconds > 0.0 && args.seconds <= 600.0) {
-        bail!("--seconds must be in (0, 600], got {}", args.seconds);
-    }
-    ensure!(
-        (1..=1024).contains(&args.connections),
-        "--connections must be in 1..=1024, got {}",
-        args.connections
-    );
     ensure!(
         (1..=16_384).contains(&args.rows),
         "--rows must be in 1..=16384 (the server's limit per call), got {}",
         args.rows
     );
-    ensure!(
-        (1..=64).contains(&args.threads),
-        "--threads must be in 1..=64, got {}",
-        args.threads
-    );
+    let runtime = load_runtime(args.seconds, args.connections, args.threads)?;
     let addr = loopback_target(&args.url)?;
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(args.threads)
-        .enable_all()
-        .build()?;
     let args = Arc::new(args);
     runtime.block_on(async move {
         // One request first: a refusal (unknown run, no checkpoint) ends the bench at once.

@@ -291,26 +291,34 @@ async fn drive(
     Ok(out)
 }
 
-/// `gyro-server bench http`.
-pub fn run(args: HttpBenchArgs) -> anyhow::Result<()> {
-    if !(args.seconds.is_finite() && args.seconds > 0.0 && args.seconds <= 600.0) {
-        bail!("--seconds must be in (0, 600], got {}", args.seconds);
+/// Checks the load every bench shares (duration, connections, client threads) and builds the
+/// client's runtime.
+pub fn load_runtime(
+    seconds: f64,
+    connections: usize,
+    threads: usize,
+) -> anyhow::Result<tokio::runtime::Runtime> {
+    if !(seconds.is_finite() && seconds > 0.0 && seconds <= 600.0) {
+        bail!("--seconds must be in (0, 600], got {seconds}");
     }
     ensure!(
-        (1..=1024).contains(&args.connections),
-        "--connections must be in 1..=1024, got {}",
-        args.connections
+        (1..=1024).contains(&connections),
+        "--connections must be in 1..=1024, got {connections}"
     );
     ensure!(
-        (1..=64).contains(&args.threads),
-        "--threads must be in 1..=64, got {}",
-        args.threads
+        (1..=64).contains(&threads),
+        "--threads must be in 1..=64, got {threads}"
     );
-    let addr = loopback_target(&args.url)?;
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(args.threads)
+    Ok(tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(threads)
         .enable_all()
-        .build()?;
+        .build()?)
+}
+
+/// `gyro-server bench http`.
+pub fn run(args: HttpBenchArgs) -> anyhow::Result<()> {
+    let runtime = load_runtime(args.seconds, args.connections, args.threads)?;
+    let addr = loopback_target(&args.url)?;
     let token = args.token.clone().unwrap_or_default();
     runtime.block_on(async move {
         let (run_id, run_status, started) = pick_run(addr, args.start_run, &token).await?;
