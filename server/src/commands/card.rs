@@ -152,7 +152,7 @@ pub fn run(args: CardArgs) -> anyhow::Result<()> {
             "environment_steps": env_steps,
             "updates": selected.updates,
             "seconds": seconds,
-            "machine": "2 cores of an AMD EPYC (AVX2 + FMA), one thread per run",
+            "machine": this_machine(),
         },
         "checkpoint": {"which": selected.which.as_str(), "updates": selected.updates},
         "onnx": {
@@ -201,6 +201,22 @@ pub fn run(args: CardArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// The machine the card is written on (the CPU model and its cores), which is where the shipped
+/// runs trained; the card cannot know more of a run trained elsewhere.
+fn this_machine() -> String {
+    let model = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|info| {
+            info.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|m| m.trim().to_string())
+        })
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string());
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    format!("{cores} cores of {model}")
 }
 
 fn write(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
