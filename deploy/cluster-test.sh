@@ -363,8 +363,11 @@ claim=$(compose logs --no-color learner 2>/dev/null | grep "external run claimed
 resumed_from=$(grep -o 'resume_step=Some([0-9]*)' <<<"$claim" | grep -o '[0-9][0-9]*' || true)
 dropped=$(grep -o 'dropped=[0-9]*' <<<"$claim" | cut -d= -f2 || true)
 [ -n "$resumed_from" ] || fail "the learner logged no claim of $r1 with resume_step=Some(N): $claim"
-[ "$resumed_from" -gt 0 ] && [ "$resumed_from" -le "$killed" ] && [ $((killed - resumed_from)) -le 250 ] ||
-    fail "worker-1 resumed $r1 from step $resumed_from, killed at step $killed (a checkpoint every 250)"
+# The run's step is its latest reported event (one every 20 updates) and a checkpoint is written
+# after the events before it are reported, so the checkpoint lies at most 19 updates past that
+# step (killed at 1240 with step-1250 on the volume: nothing lost) and at most 250 before it.
+[ "$resumed_from" -gt 0 ] && [ $((resumed_from - killed)) -lt 20 ] && [ $((killed - resumed_from)) -lt 270 ] ||
+    fail "worker-1 resumed $r1 from step $resumed_from, killed at step $killed (a checkpoint every 250, events every 20)"
 log "started worker-1's container again: it resumed $r1 from its checkpoint step-$resumed_from on the volume; the learner dropped the ${dropped:-?} events measured after it (resumes=$f)"
 rc=$(t 120 docker wait "$w1") || fail "worker-1 (index 1) did not end within 120 s of its restart"
 [ "$rc" = 0 ] || { t 10 docker logs --tail 20 "$w1" >&3 2>&1; fail "worker-1 (index 1) exited $rc after its restart"; }
