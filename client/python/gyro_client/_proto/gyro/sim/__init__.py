@@ -1,0 +1,1 @@
+"""Generated package (client/python/generate_stubs.sh); do not edit."""
