@@ -4,7 +4,7 @@ use clap::{Parser, Subcommand};
 // The commands live in the library (src/lib.rs), which the fuzz targets and tests link too.
 use gyro_server::commands::{
     act, algorithms, baselines, bench, card, compare, dataset, eval, export, health, rollout,
-    sweep, train, up,
+    simulate, sweep, train, up,
 };
 use gyro_server::util::logging::{self, LogFormat};
 use gyro_server::{learner_service, sim_service};
@@ -65,6 +65,9 @@ enum Command {
     Export(export::ExportArgs),
     /// Actions of a trained run's policy for observations given as JSON on stdin.
     Act(act::ActArgs),
+    /// Step the batched simulator in process with actions from a .npy file and write every
+    /// observation, reward and flag as .npy files (the reference for simulator clients).
+    Simulate(simulate::SimulateArgs),
     /// A trained run's controller for models/: the ONNX file and its card (JSON, Markdown, step
     /// response) with its evaluation beside the classical controllers.
     Card(card::CardArgs),
@@ -100,6 +103,7 @@ fn main() -> std::process::ExitCode {
         Command::Compare(args) => compare::run(args),
         Command::Export(args) => export::run(args),
         Command::Act(args) => act::run(args),
+        Command::Simulate(args) => simulate::run(args),
         Command::Card(args) => card::run(args),
         Command::Health(args) => return health::run(args),
     };

@@ -297,6 +297,35 @@ pub const MAX_SUBSTEPS: u32 = 4096;
 pub const MAX_EPISODE_STEPS: u32 = 1_000_000;
 
 impl EnvConfig {
+    /// Parses and validates a configuration given as JSON, as every boundary takes it (the
+    /// simulator service's `env_config_json`, `gyro-server simulate --env-config`): empty is the
+    /// default, missing fields take their defaults, and an unknown top-level key is an error (a
+    /// typo would otherwise silently leave a default in place).
+    pub fn from_json(json: &str) -> Result<EnvConfig, SimError> {
+        if json.trim().is_empty() {
+            return Ok(EnvConfig::default());
+        }
+        let value: serde_json::Value = serde_json::from_str(json)
+            .map_err(|e| SimError::InvalidConfig(format!("not JSON: {e}")))?;
+        if let (Some(given), Ok(serde_json::Value::Object(known))) = (
+            value.as_object(),
+            serde_json::to_value(EnvConfig::default()),
+        ) {
+            if let Some(k) = given.keys().find(|k| !known.contains_key(*k)) {
+                let mut names: Vec<&str> = known.keys().map(String::as_str).collect();
+                names.sort_unstable();
+                return Err(SimError::InvalidConfig(format!(
+                    "unknown field `{k}` (known: {})",
+                    names.join(", ")
+                )));
+            }
+        }
+        let config: EnvConfig =
+            serde_json::from_value(value).map_err(|e| SimError::InvalidConfig(e.to_string()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
     pub fn validate(&self) -> Result<(), SimError> {
         if self.substeps == 0 || self.substeps > MAX_SUBSTEPS {
             return Err(SimError::InvalidConfig(format!(

@@ -18,6 +18,7 @@
 //! | `export` | [`export`] | a trained run's deterministic policy as an ONNX file |
 //! | `card` | [`card`] | a trained run's controller for `models/`: the ONNX file and its card, evaluated beside the classical controllers |
 //! | `act` | [`act`] | a trained run's native policy on JSON observations (the reference for exported files) |
+//! | `simulate` | [`simulate`] | the batched simulator driven by recorded actions (.npy in, .npy out): the reference for simulator clients |
 
 pub mod act;
 pub mod algorithms;
@@ -30,6 +31,7 @@ pub mod eval;
 pub mod export;
 pub mod health;
 pub mod rollout;
+pub mod simulate;
 pub mod sweep;
 pub mod train;
 pub mod up;

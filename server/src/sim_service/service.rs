@@ -91,31 +91,10 @@ fn unfinished(what: &str, e: tokio::task::JoinError) -> Status {
     }
 }
 
-/// Parses `env_config_json`: empty is the default; unknown top-level keys are errors (a typo
-/// would otherwise silently leave a default in place).
+/// Parses `env_config_json` ([`EnvConfig::from_json`]), naming the field in the error.
 fn parse_env_config(json: &str) -> Result<EnvConfig, Status> {
-    if json.trim().is_empty() {
-        return Ok(EnvConfig::default());
-    }
-    let value: serde_json::Value = serde_json::from_str(json)
-        .map_err(|e| Status::invalid_argument(format!("env_config_json is not JSON: {e}")))?;
-    if let (Some(given), Ok(serde_json::Value::Object(known))) = (
-        value.as_object(),
-        serde_json::to_value(EnvConfig::default()),
-    ) {
-        if let Some(k) = given.keys().find(|k| !known.contains_key(*k)) {
-            let mut names: Vec<&str> = known.keys().map(String::as_str).collect();
-            names.sort_unstable();
-            return Err(Status::invalid_argument(format!(
-                "env_config_json: unknown field `{k}` (known: {})",
-                names.join(", ")
-            )));
-        }
-    }
-    let config: EnvConfig = serde_json::from_value(value)
-        .map_err(|e| Status::invalid_argument(format!("env_config_json: {e}")))?;
-    config.validate().map_err(sim_status)?;
-    Ok(config)
+    EnvConfig::from_json(json)
+        .map_err(|e| Status::invalid_argument(format!("env_config_json: {e}")))
 }
 
 fn specs(count: usize, config: &EnvConfig) -> pb::Specs {
