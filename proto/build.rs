@@ -12,6 +12,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             "proto/gyro/learner/v1/learner.proto",
             "gyro_learner_descriptor.bin",
         ),
+        // dm_env_rpc v1 (served beside the simulator); its set also carries the imported
+        // google/rpc/status.proto and google/protobuf/any.proto, so reflection can resolve them.
+        (
+            "proto/dm_env_rpc/v1/dm_env_rpc.proto",
+            "dm_env_rpc_descriptor.bin",
+        ),
     ] {
         tonic_prost_build::configure()
             .file_descriptor_set_path(out_dir.join(descriptor))
