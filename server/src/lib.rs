@@ -6,7 +6,7 @@
 //!
 //! | module | what | serves or uses |
 //! |---|---|---|
-//! | [`sim_service`] | the gRPC simulator service `gyro.sim.v1.Simulator`: batches, sessions, limits; `gyro-server sim` | `gyro-sim` |
+//! | [`sim_service`] | the gRPC simulator service `gyro.sim.v1.Simulator`: batches, sessions, limits, and `dm_env_rpc.v1.Environment` over the same batches (`dm_env`); `gyro-server sim` | `gyro-sim` |
 //! | [`learner_service`] | the learner service: run manager and threads, SQLite store, gRPC `gyro.learner.v1.Learner`, HTTP API + SSE + `/metrics` + dashboard; `gyro-server learner` | `gyro-learner`, [`remote_env`] |
 //! | [`remote_env`] | `RemoteEnv`: the learner's environment over one or more sim servers (sharding, failover) | the sim service's gRPC |
 //! | [`commands`] | the other commands, one file each: `up`, `rollout`, `eval`, `dataset`, `train`, `compare`, `bench`, `health` | both services |
