@@ -50,7 +50,9 @@ fn write_actions(path: &std::path::Path, shape: &[u64], values: &[f32]) {
     let mut w = npyz::WriteOptions::new()
         .default_dtype()
         .shape(shape)
-        .writer(std::io::BufWriter::new(std::fs::File::create(path).unwrap()))
+        .writer(std::io::BufWriter::new(
+            std::fs::File::create(path).unwrap(),
+        ))
         .begin_nd()
         .unwrap();
     w.extend(values.iter().copied()).unwrap();
@@ -77,13 +79,25 @@ fn simulate_of_the_binary_equals_the_batch_env_across_an_autoreset() {
     );
     let config = r#"{"episode_steps": 12, "randomization": "report"}"#;
     let out = std::process::Command::new(workspace_binary("gyro-server", "gyro-server"))
-        .args(["simulate", "--seed", "11", "--env-config", config, "--json", "--actions"])
+        .args([
+            "simulate",
+            "--seed",
+            "11",
+            "--env-config",
+            config,
+            "--json",
+            "--actions",
+        ])
         .arg(dir.join("a.npy"))
         .arg("-o")
         .arg(dir.join("out"))
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(summary["episodes_ended"], 2 * count);
 
@@ -131,7 +145,10 @@ fn simulate_of_the_binary_equals_the_batch_env_across_an_autoreset() {
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&nan.stderr);
-    assert!(err.contains("step 0") && err.contains("not finite"), "{err}");
+    assert!(
+        err.contains("step 0") && err.contains("not finite"),
+        "{err}"
+    );
 }
 
 /// A fresh directory under the system temp dir, emptied first.
