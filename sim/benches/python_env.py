@@ -39,7 +39,9 @@ Variants (``--variant``):
   favourable to Python.
 * ``numpy-rk4`` -- N environments batched as a struct of NumPy arrays,
   fixed-step RK4 with 4 substeps of 12.5 ms (the Rust simulator's default),
-  vectorized over the batch, with autoreset of finished episodes. This is the
+  vectorized over the batch, with autoreset of finished episodes: the Python
+  client's ``client/python/bench/numpy_env.py`` (held there to the Rust env's
+  own trajectories, step by step, to one float32 ulp). This is the
   best a straightforward vectorized Python environment does. Resets draw from
   one Generator for the whole batch (vectorized), so, unlike the spec's
   per-instance RNG streams, episodes depend on the batch size; that does not
@@ -144,6 +146,8 @@ class Params:
 
     def __init__(self, friction=False, legacy_inertia_sign=False,
                  clip_velocities=True, saturate_actions=True):
+        self.friction = friction
+        self.legacy_inertia_sign = legacy_inertia_sign
         self.f_vr = F_VR_TABLE3 if friction else 0.0
         self.f_vb = F_VB_TABLE3 if friction else 0.0
         # M(phi) = J2 + s * sin^2 phi, s = -J1 (corrected) or +J1 (legacy)
@@ -244,104 +248,28 @@ class ScipyGyroEnv:
 # --------------------------------------------------------------------------- #
 # Variant 2: N environments, struct of NumPy arrays, fixed-step RK4
 # --------------------------------------------------------------------------- #
-class NumpyGyroBatch:
-    """N environments as a struct of arrays, RK4 with fixed substeps, autoreset."""
+# The batched NumPy environment is the Python client's (client/python/bench/numpy_env.py): one
+# implementation, held to the Rust env's trajectories there and to RK45 and the conservation laws
+# here (``--check``).
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..",
+                                "client", "python", "bench"))
+import numpy_env  # noqa: E402
 
-    def __init__(self, n, seed=0, params=None, substeps=4):
-        self.n = n
-        self.p = params or Params()
-        self.substeps = substeps
-        self.h = DT / substeps
-        self.rng = np.random.default_rng(seed)
-        z = np.zeros(n)
-        self.th, self.thd, self.ph, self.phd = z.copy(), z.copy(), z.copy(), z.copy()
-        self.th_ref, self.ph_ref, self.omega = z.copy(), z.copy(), z.copy()
-        self.t = np.zeros(n, dtype=np.int64)
 
-    def reset(self, mask=None):
-        r = self.rng
-        idx = np.arange(self.n) if mask is None else np.flatnonzero(mask)
-        k = idx.size
-        if k:
-            self.th[idx] = r.uniform(-PI, PI, k)
-            self.thd[idx] = r.uniform(-V_MAX, V_MAX, k)
-            self.ph[idx] = r.uniform(-PI, PI, k)
-            self.phd[idx] = r.uniform(-V_MAX, V_MAX, k)
-            self.th_ref[idx] = r.uniform(-PI, PI, k)
-            self.ph_ref[idx] = r.uniform(-PI, PI, k)
-            self.omega[idx] = r.uniform(-OMEGA_MAX, OMEGA_MAX, k)
-            self.t[idx] = 0
-        return self.observe()
+def numpy_model(params, substeps=4):
+    """The ``numpy_env.Model`` of these ``Params``."""
+    return numpy_env.Model(friction="table3" if params.friction else "none",
+                           legacy_inertia_sign=params.legacy_inertia_sign, substeps=substeps,
+                           clip_velocities=params.clip_velocities,
+                           saturate_actions=params.saturate_actions)
 
-    def set_state(self, th, thd, ph, phd, th_ref, ph_ref, omega):
-        for name, v in zip(("th", "thd", "ph", "phd", "th_ref", "ph_ref", "omega"),
-                           (th, thd, ph, phd, th_ref, ph_ref, omega)):
-            getattr(self, name)[:] = v
-        self.t[:] = 0
 
-    def _accel(self, thd, ph, phd, t_th, t_ph):
-        p, w = self.p, self.omega
-        s = np.sin(ph)
-        c = np.cos(ph)
-        sc = s * c
-        jwc = (J_DX3 * w) * c
-        m = J2 + p.m_sign * (s * s)
-        thdd = (t_th - p.f_vr * thd + (2.0 * J1) * sc * thd * phd - jwc * phd) / m
-        phdd = (t_ph - p.f_vb * phd - J1 * sc * thd * thd + jwc * thd) * (1.0 / J3)
-        return thdd, phdd
-
-    def integrate(self, t_th, t_ph):
-        """RK4 over one control step with torques held; updates state in place."""
-        th, thd, ph, phd = self.th, self.thd, self.ph, self.phd
-        h = self.h
-        h2, h6 = 0.5 * h, h / 6.0
-        for _ in range(self.substeps):
-            a1, b1 = self._accel(thd, ph, phd, t_th, t_ph)
-            thd2, phd2 = thd + h2 * a1, phd + h2 * b1
-            a2, b2 = self._accel(thd2, ph + h2 * phd, phd2, t_th, t_ph)
-            thd3, phd3 = thd + h2 * a2, phd + h2 * b2
-            a3, b3 = self._accel(thd3, ph + h2 * phd2, phd3, t_th, t_ph)
-            thd4, phd4 = thd + h * a3, phd + h * b3
-            a4, b4 = self._accel(thd4, ph + h * phd3, phd4, t_th, t_ph)
-            th = th + h6 * (thd + 2.0 * thd2 + 2.0 * thd3 + thd4)
-            ph = ph + h6 * (phd + 2.0 * phd2 + 2.0 * phd3 + phd4)
-            thd = thd + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
-            phd = phd + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-        self.th, self.thd, self.ph, self.phd = th, thd, ph, phd
-
-    def step(self, actions):
-        """actions: (n, 2) normalized. Returns obs (n, 9), reward, terminated,
-        truncated; truncated envs are reset in place (obs is the new episode's)."""
-        a = check_action(actions, self.p.saturate_actions)
-        a_th, a_ph = a[:, 0], a[:, 1]
-        self.integrate((K_THETA * U_MAX) * a_th, (K_PHI * U_MAX) * a_ph)
-        if self.p.clip_velocities:
-            np.clip(self.thd, -V_MAX, V_MAX, out=self.thd)
-            np.clip(self.phd, -V_MAX, V_MAX, out=self.phd)
-        self.t += 1
-        e_th = wrap(self.th - self.th_ref)
-        e_ph = wrap(self.ph - self.ph_ref)
-        reward = normalized_reward(e_th, e_ph, self.thd, self.phd, a_th, a_ph)
-        truncated = self.t >= EP_LEN
-        terminated = np.zeros(self.n, dtype=bool)
-        if truncated.any():
-            obs = self.reset(truncated)
-        else:
-            obs = self.observe()
-        return obs, reward, terminated, truncated
-
-    def observe(self):
-        obs = np.empty((self.n, 9), dtype=np.float32)
-        obs[:, 0] = np.cos(self.th)
-        obs[:, 1] = np.sin(self.th)
-        obs[:, 2] = self.thd * (1.0 / V_MAX)
-        obs[:, 3] = np.cos(self.ph)
-        obs[:, 4] = np.sin(self.ph)
-        obs[:, 5] = self.phd * (1.0 / V_MAX)
-        obs[:, 6] = self.th_ref * (1.0 / PI)
-        obs[:, 7] = self.ph_ref * (1.0 / PI)
-        obs[:, 8] = self.omega * (1.0 / OMEGA_MAX)
-        return obs
+def numpy_integrate(model, state, a_th, a_ph):
+    """One control step of ``state`` = (th, thd, ph, phd, omega) arrays under normalized actions
+    (velocities not clipped): the new (th, thd, ph, phd)."""
+    th, thd, ph, phd, omega = (np.asarray(x, dtype=np.float64) for x in state)
+    return numpy_env.integrate(model, th, thd, ph, phd, omega, K_THETA * U_MAX * np.asarray(a_th),
+                               K_PHI * U_MAX * np.asarray(a_ph))
 
 
 # --------------------------------------------------------------------------- #
@@ -362,7 +290,11 @@ def bench_scipy(steps, seed, params):
 
 
 def bench_numpy(batch, steps, seed, params, substeps):
-    env = NumpyGyroBatch(batch, seed=seed, params=params, substeps=substeps)
+    m = numpy_model(params, substeps)
+    env = numpy_env.NumpyGyroEnv(batch, seed=seed, friction=m.friction,
+                                 legacy_inertia_sign=params.legacy_inertia_sign,
+                                 substeps=substeps, clip_velocities=params.clip_velocities,
+                                 saturate_actions=params.saturate_actions)
     act_rng = np.random.default_rng(seed + 1)
     env.reset()
     env.step(act_rng.uniform(-1.0, 1.0, (batch, 2)))  # warm-up, untimed
@@ -404,10 +336,9 @@ def run_check():
         for st in CHECK_STATES:
             state, a = st[:7], st[7:]
             ref = _reference_step(state, a, params)
-            b = NumpyGyroBatch(1, params=params, substeps=4)
-            b.set_state(*state)
-            b.integrate(np.array([K_THETA * U_MAX * a[0]]), np.array([K_PHI * U_MAX * a[1]]))
-            got = np.array([b.th[0], b.thd[0], b.ph[0], b.phd[0]])
+            th, thd, ph, phd, _, _, omega = ([v] for v in state)
+            got = np.concatenate(numpy_integrate(numpy_model(params), (th, thd, ph, phd, omega),
+                                                 [a[0]], [a[1]]))
             worst_ang = max(worst_ang, abs(got[0] - ref[0]), abs(got[2] - ref[2]))
             worst_vel = max(worst_vel, abs(got[1] - ref[1]), abs(got[3] - ref[3]))
             se = ScipyGyroEnv(params=params)
@@ -424,13 +355,19 @@ def run_check():
 
     # 3: energy conservation, no torque, no friction, 16 substeps, one episode
     n = len(CHECK_STATES)
-    b = NumpyGyroBatch(n, params=nominal, substeps=16)
-    b.set_state(*[np.array([s[i] for s in CHECK_STATES]) for i in range(7)])
-    e0 = 0.5 * inertia_theta(b.ph, nominal) * b.thd ** 2 + 0.5 * J3 * b.phd ** 2
+    fine = numpy_model(nominal, substeps=16)
+    start = [np.array([s[i] for s in CHECK_STATES]) for i in range(7)]
+    omega = start[6]
+
+    def energy(th, thd, ph, phd):
+        return 0.5 * inertia_theta(ph, nominal) * thd ** 2 + 0.5 * J3 * phd ** 2
+
+    x = tuple(start[:4])
+    e0 = energy(*x)
     zero = np.zeros(n)
     for _ in range(EP_LEN):
-        b.integrate(zero, zero)
-    e1 = 0.5 * inertia_theta(b.ph, nominal) * b.thd ** 2 + 0.5 * J3 * b.phd ** 2
+        x = numpy_integrate(fine, (*x, omega), zero, zero)
+    e1 = energy(*x)
     moving = e0 > 0
     rel = np.abs(e1 - e0)[moving] / e0[moving]
     drift_at_rest = float(np.max(np.abs(e1 - e0)[~moving])) if (~moving).any() else 0.0
@@ -440,17 +377,15 @@ def run_check():
     ok &= r3
 
     # 4: p_theta conservation with T_theta = 0, arbitrary T_phi, no friction
-    b = NumpyGyroBatch(n, params=nominal, substeps=16)
-    b.set_state(*[np.array([s[i] for s in CHECK_STATES]) for i in range(7)])
+    def p_theta(th, thd, ph, phd):
+        return inertia_theta(ph, nominal) * thd + J_DX3 * omega * np.sin(ph)
 
-    def p_theta():
-        return inertia_theta(b.ph, nominal) * b.thd + J_DX3 * b.omega * np.sin(b.ph)
-
-    p0 = p_theta()
+    x = tuple(start[:4])
+    p0 = p_theta(*x)
     rng = np.random.default_rng(7)
     for _ in range(EP_LEN):
-        b.integrate(zero, K_PHI * U_MAX * rng.uniform(-1.0, 1.0, n))
-    p1 = p_theta()
+        x = numpy_integrate(fine, (*x, omega), zero, rng.uniform(-1.0, 1.0, n))
+    p1 = p_theta(*x)
     # relative to |p0|, floored at the momentum scale J2 * vmax (some start at p0 = 0)
     scale = np.maximum(np.abs(p0), J2 * V_MAX)
     rel_p = float(np.max(np.abs(p1 - p0) / scale))

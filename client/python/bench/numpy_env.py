@@ -144,6 +144,16 @@ def step_samples(model, state, actions):
     return (theta, theta_dot, phi, phi_dot, omega), np.array(th_s), np.array(ph_s)
 
 
+def integrate(model, theta, theta_dot, phi, phi_dot, omega, tq_t, tq_p):
+    """One control step of ``model.substeps`` RK4 substeps with the torques held, velocities not
+    clipped: the new (θ, θ̇, φ, φ̇). ``sim/benches/python_env.py --check`` holds it to SciPy's
+    RK45 and to the conservation laws."""
+    for _ in range(model.substeps):
+        theta, theta_dot, phi, phi_dot = _rk4(model, theta, theta_dot, phi, phi_dot, omega,
+                                              tq_t, tq_p)
+    return theta, theta_dot, phi, phi_dot
+
+
 def _rk4(model, theta, theta_dot, phi, phi_dot, omega, tq_t, tq_p):
     """One RK4 substep, stage by stage as ``Block::integrate`` (same additions, same order)."""
     h = CONTROL_PERIOD / model.substeps
@@ -267,9 +277,8 @@ class NumpyGyroEnv:
         tq_t = K_THETA * MAX_VOLTAGE * a[:, 0]
         tq_p = K_PHI * MAX_VOLTAGE * a[:, 1]
         # Every lane is integrated (as in the Rust kernel); resetting lanes are overwritten below.
-        th, thd, ph, phd = self.theta, self.theta_dot, self.phi, self.phi_dot
-        for _ in range(self.model.substeps):
-            th, thd, ph, phd = _rk4(self.model, th, thd, ph, phd, self.omega, tq_t, tq_p)
+        th, thd, ph, phd = integrate(self.model, self.theta, self.theta_dot, self.phi,
+                                     self.phi_dot, self.omega, tq_t, tq_p)
         if self.model.clip_velocities:
             np.clip(thd, -MAX_GIMBAL_SPEED, MAX_GIMBAL_SPEED, out=thd)
             np.clip(phd, -MAX_GIMBAL_SPEED, MAX_GIMBAL_SPEED, out=phd)
