@@ -26,7 +26,7 @@ Tolerances, and why
   ``test_first_episode_runs_freely_on_the_rust_trajectory``).
 
 Run: ``python -m pytest client/python/bench/test_numpy_env.py`` (needs numpy, pytest and a built
-``target/release/gyro-server``; ``GYRO_SERVER`` overrides the path). A few seconds.
+``target/release/gyro-server``; ``GYRO_BIN`` overrides the path). A few seconds.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ import pytest
 from numpy_env import NumpyGyroEnv, state_from_observations
 
 ROOT = pathlib.Path(__file__).resolve().parents[3]
-SERVER = pathlib.Path(os.environ.get("GYRO_SERVER", ROOT / "target/release/gyro-server"))
+SERVER = pathlib.Path(os.environ.get("GYRO_BIN", ROOT / "target/release/gyro-server"))
 
 ONE_STEP_OBS_TOL = 1e-6
 ONE_STEP_REWARD_TOL = 2e-5
@@ -62,7 +62,7 @@ def rust_trajectory(tmp_path, actions, env_config=""):
     """What the Rust BatchEnv(N, SEED, env_config) returns for reset + the T actions."""
     if not SERVER.exists():
         pytest.fail(f"{SERVER} is missing: build it (cargo build --release -p gyro-server) "
-                    "or point GYRO_SERVER at one")
+                    "or point GYRO_BIN at one")
     path = tmp_path / "actions.npy"
     np.save(path, np.ascontiguousarray(actions, dtype=np.float32))
     out = tmp_path / "out"

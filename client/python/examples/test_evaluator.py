@@ -6,7 +6,7 @@ Both evaluate the same 200 initial conditions (the evaluation seed) with the sam
 the Python side rebuilds the 3 in-step samples of the protocol with the NumPy model from float32
 observations, so MAE and MSSE agree to ≈1e-8 rad (measured: 2e-10 and 5e-10), and the success
 rate, in-bounds and unsteady shares exactly. Needs gyro_client, numpy and the release
-``gyro-server`` (``GYRO_SERVER`` overrides the path); no torch. About 5 s.
+``gyro-server`` (``GYRO_BIN`` overrides the path); no torch. About 5 s.
 
 Run: ``python -m pytest client/python/examples/test_evaluator.py``
 """
@@ -23,13 +23,13 @@ import pytest
 
 import sb3_sac
 
-SERVER = pathlib.Path(os.environ.get("GYRO_SERVER", sb3_sac.ROOT / "target/release/gyro-server"))
+SERVER = pathlib.Path(os.environ.get("GYRO_BIN", sb3_sac.ROOT / "target/release/gyro-server"))
 
 
 @pytest.fixture(scope="module")
 def server_url():
     if not SERVER.exists():
-        pytest.fail(f"{SERVER} is missing: cargo build --release -p gyro-server, or GYRO_SERVER")
+        pytest.fail(f"{SERVER} is missing: cargo build --release -p gyro-server, or GYRO_BIN")
     proc, url = sb3_sac.start_server(SERVER)
     yield url
     proc.terminate()
