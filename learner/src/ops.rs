@@ -17,12 +17,14 @@ use crate::error::{Context, Result};
 const SQRT_2_OVER_PI: f64 = 0.797_884_560_802_865_4;
 const GELU_A: f64 = 0.044_715;
 
-/// tanh in f32 by Eigen's rational approximation (`generic_fast_tanh_float`): |error| < 6e-7
-/// (≈ 4 ulp near ±1 after f32 rounding), branch-free, several times faster than libm's `tanhf`
-/// (which dominated the cost of a GELU layer).
-#[inline(always)]
-fn tanh_f32(x: f32) -> f32 {
-    const A: [f32; 7] = [
+/// The f32 GELU's constants, shared with the ONNX exporter, whose graph writes out the same
+/// operations (so every runtime computes this function, not its own tanh).
+pub(crate) mod gelu_constants {
+    pub const C: f32 = super::SQRT_2_OVER_PI as f32;
+    pub const A: f32 = super::GELU_A as f32;
+    /// Eigen's `generic_fast_tanh_float`: tanh x ≈ x·p(x²)/q(x²) on |x| ≤ CLAMP.
+    pub const CLAMP: f32 = 7.905_311;
+    pub const P: [f32; 7] = [
         4.893_524_6e-3,
         6.372_619_3e-4,
         1.485_722_4e-5,
@@ -31,11 +33,19 @@ fn tanh_f32(x: f32) -> f32 {
         2.000_188e-13,
         -2.760_768_5e-16,
     ];
-    const B: [f32; 4] = [4.893_525e-3, 2.268_434_6e-3, 1.185_347e-4, 1.198_258_4e-6];
-    let x = x.clamp(-7.905_311, 7.905_311);
+    pub const Q: [f32; 4] = [4.893_525e-3, 2.268_434_6e-3, 1.185_347e-4, 1.198_258_4e-6];
+}
+
+/// tanh in f32 by Eigen's rational approximation (`generic_fast_tanh_float`): |error| < 6e-7
+/// (≈ 4 ulp near ±1 after f32 rounding), branch-free, several times faster than libm's `tanhf`
+/// (which dominated the cost of a GELU layer).
+#[inline(always)]
+pub(crate) fn tanh_f32(x: f32) -> f32 {
+    use gelu_constants::{CLAMP, P, Q};
+    let x = x.clamp(-CLAMP, CLAMP);
     let x2 = x * x;
-    let p = (((((A[6] * x2 + A[5]) * x2 + A[4]) * x2 + A[3]) * x2 + A[2]) * x2 + A[1]) * x2 + A[0];
-    let q = ((B[3] * x2 + B[2]) * x2 + B[1]) * x2 + B[0];
+    let p = (((((P[6] * x2 + P[5]) * x2 + P[4]) * x2 + P[3]) * x2 + P[2]) * x2 + P[1]) * x2 + P[0];
+    let q = ((Q[3] * x2 + Q[2]) * x2 + Q[1]) * x2 + Q[0];
     x * p / q
 }
 
@@ -47,7 +57,7 @@ fn tanh_f64(x: f64) -> f64 {
 macro_rules! gelu_kernels {
     ($fwd:ident, $deriv:ident, $t:ty, $tanh:ident) => {
         #[inline(always)]
-        fn $fwd(x: $t) -> $t {
+        pub(crate) fn $fwd(x: $t) -> $t {
             let c = SQRT_2_OVER_PI as $t;
             let a = GELU_A as $t;
             0.5 * x * (1.0 + $tanh(c * x * (1.0 + a * x * x)))

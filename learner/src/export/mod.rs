@@ -477,39 +477,9 @@ impl SplitFlow {
 }
 
 /// The f32 GELU of [`crate::ops::gelu`], constant for constant: the tanh form
-/// 0.5·x·(1 + tanh(c·x·(1 + a·x²))) with the rational tanh of [`tanh_rational`]. The ONNX graph
-/// writes out the same operations, so every runtime computes this function rather than its own
-/// tanh approximation (a test holds it to `ops::gelu` bit for bit).
-pub(crate) mod gelu_constants {
-    pub const C: f32 = 0.797_884_560_802_865_4_f64 as f32;
-    pub const A: f32 = 0.044_715_f64 as f32;
-    /// Eigen's `generic_fast_tanh_float`: tanh x ≈ x·p(x²)/q(x²) on |x| ≤ CLAMP.
-    pub const CLAMP: f32 = 7.905_311;
-    pub const P: [f32; 7] = [
-        4.893_524_6e-3,
-        6.372_619_3e-4,
-        1.485_722_4e-5,
-        5.122_297e-8,
-        -8.604_672e-11,
-        2.000_188e-13,
-        -2.760_768_5e-16,
-    ];
-    pub const Q: [f32; 4] = [4.893_525e-3, 2.268_434_6e-3, 1.185_347e-4, 1.198_258_4e-6];
-}
-
-pub(crate) fn tanh_rational(x: f32) -> f32 {
-    use gelu_constants::{CLAMP, P, Q};
-    let x = x.clamp(-CLAMP, CLAMP);
-    let x2 = x * x;
-    let p = (((((P[6] * x2 + P[5]) * x2 + P[4]) * x2 + P[3]) * x2 + P[2]) * x2 + P[1]) * x2 + P[0];
-    let q = ((Q[3] * x2 + Q[2]) * x2 + Q[1]) * x2 + Q[0];
-    x * p / q
-}
-
-pub(crate) fn gelu(x: f32) -> f32 {
-    use gelu_constants::{A, C};
-    0.5 * x * (1.0 + tanh_rational(C * x * (1.0 + A * x * x)))
-}
+// The exported GELU is `ops`' f32 GELU (its constants are the graph's); a test holds the graph
+// to `ops::gelu` bit for bit.
+pub(crate) use crate::ops::{gelu_constants, gelu_f32 as gelu};
 
 /// LayerNorm in the order of `candle_nn::ops::layer_norm_slow` (and of the graph).
 fn layer_norm(row: &mut [f32], ln: &LayerNorm) {
