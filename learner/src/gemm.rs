@@ -1,69 +1,179 @@
-//! Single-threaded f32 matrix products for the update's hot loops.
+//! Single-threaded f32 matrix products for the update's hot loops, with a runtime-chosen kernel.
 //!
 //! An update runs its halves on threads of their own with one thread per matmul, so what limits
 //! it is how fast *one core* multiplies the 256-row matrices of the K-step flow chains. candle's
-//! CPU matmul (the `gemm` crate) uses AVX2 on stable Rust and pays a fixed cost per call that is
-//! large at these shapes; [`matmul`] packs both operands into panels and runs an 8×32 AVX-512
-//! register-blocked kernel instead, where the CPU has AVX-512F and the operands are f32 on the CPU,
-//! and falls back to candle's matmul everywhere else (other dtypes, devices, ranks or CPUs).
+//! CPU matmul (the `gemm` crate) pays a fixed cost per call that is large at these shapes; [`matmul`]
+//! packs both operands into panels and runs a register-blocked kernel instead:
+//! - [`Kernel::Avx512`], 8×32 tiles, where the CPU has AVX-512F;
+//! - [`Kernel::Avx2Fma`], 6×16 tiles, where it has AVX2 and FMA (AMD EPYC and most others);
+//! - [`Kernel::Portable`], plain Rust, the reference the others are tested against.
 //!
-//! It is a candle [`CustomOp2`] with a backward pass, so autograd through it is exact. Operands may
-//! be transposed or broadcast views: packing reads any strides. `GYRO_GEMM=candle` turns the kernel
-//! off (read once per process), which is how the benchmarks compare both in one binary.
+//! Every kernel sums each element in the same order — fused multiply-adds from zero over a block
+//! of [`KC`] products, blocks added in turn, then the bias — so all three give the same bits, and a
+//! row comes out the same alone or inside a batch. Other dtypes, devices, ranks and outputs
+//! narrower than [`MIN_COLUMNS`] go to candle's matmul.
+//!
+//! It is a candle [`CustomOp2`] (with a bias, [`CustomOp3`]) with a backward pass, so autograd
+//! through it is exact. Operands may be transposed or broadcast views: packing reads any strides.
+//! `GYRO_GEMM=candle|portable|avx2|avx512` forces a choice (read once per process; a kernel the
+//! CPU lacks falls back to the best it has), which is how the benchmarks compare them in one binary.
 
 use std::sync::OnceLock;
 
-use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Shape, Tensor};
 
-/// Rows of A (and C) per kernel call.
-const MR: usize = 8;
-/// Columns of B (and C) per kernel call: two 16-float registers.
-const NR: usize = 32;
-/// Narrower products go to candle's matmul.
+/// Narrower products go to candle's matmul (a 16- or 32-column panel would be mostly padding).
 const MIN_COLUMNS: usize = 16;
-/// Depth of one packed block (keeps a packed B block of 256×n floats in L2).
+/// Depth of one packed block (keeps a packed B block of 256×n floats in L2). Part of the
+/// summation order, so the same for every kernel.
 const KC: usize = 256;
 
-/// Whether [`matmul`] uses the AVX-512 kernel on this machine (and `GYRO_GEMM` allows it).
-pub fn kernel_available() -> bool {
-    static AVAILABLE: OnceLock<bool> = OnceLock::new();
-    *AVAILABLE.get_or_init(|| {
-        let allowed = std::env::var("GYRO_GEMM").map_or(true, |v| v != "candle");
-        allowed && cpu_has_avx512()
+/// A register-blocked f32 kernel.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kernel {
+    /// 8×32 tiles in AVX-512F registers.
+    Avx512,
+    /// 6×16 tiles in AVX2 registers with FMA.
+    Avx2Fma,
+    /// Plain Rust (`f32::mul_add`), the reference; slow where FMA is not a CPU instruction.
+    Portable,
+}
+
+impl Kernel {
+    /// Rows × columns of C per kernel call.
+    fn tile(self) -> (usize, usize) {
+        match self {
+            Kernel::Avx512 => (8, 32),
+            Kernel::Avx2Fma => (6, 16),
+            Kernel::Portable => (4, 16),
+        }
+    }
+
+    /// Whether this CPU can run it.
+    pub fn supported(self) -> bool {
+        match self {
+            Kernel::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx2Fma => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    /// The fastest kernel this CPU supports, if any beats candle here.
+    pub fn best() -> Option<Kernel> {
+        [Kernel::Avx512, Kernel::Avx2Fma]
+            .into_iter()
+            .find(|k| k.supported())
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernel::Avx512 => "avx512",
+            Kernel::Avx2Fma => "avx2",
+            Kernel::Portable => "portable",
+        }
+    }
+}
+
+/// The kernel [`matmul`] uses in this process (`None`: candle's matmul), from the CPU and
+/// `GYRO_GEMM`.
+pub fn kernel() -> Option<Kernel> {
+    static CHOSEN: OnceLock<Option<Kernel>> = OnceLock::new();
+    *CHOSEN.get_or_init(|| {
+        let wanted = std::env::var("GYRO_GEMM").unwrap_or_default();
+        match wanted.as_str() {
+            "candle" => None,
+            "portable" => Some(Kernel::Portable),
+            "avx512" if Kernel::Avx512.supported() => Some(Kernel::Avx512),
+            "avx2" if Kernel::Avx2Fma.supported() => Some(Kernel::Avx2Fma),
+            "" | "avx512" | "avx2" => Kernel::best(),
+            other => {
+                tracing::warn!(
+                    "GYRO_GEMM={other:?} is not one of candle, portable, avx2, avx512; using the best kernel"
+                );
+                Kernel::best()
+            }
+        }
     })
 }
 
-#[cfg(target_arch = "x86_64")]
-fn cpu_has_avx512() -> bool {
-    std::arch::is_x86_feature_detected!("avx512f")
+/// Whether [`matmul`] uses one of this module's kernels (rather than candle's matmul).
+pub fn kernel_available() -> bool {
+    kernel().is_some()
 }
 
-#[cfg(not(target_arch = "x86_64"))]
-fn cpu_has_avx512() -> bool {
-    false
-}
-
-/// `a · b` with candle's broadcasting-free matmul semantics (`[.., m, k] · [.., k, n]`, equal
-/// batch dimensions), through the AVX-512 kernel where it applies.
-pub fn matmul(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
-    let applies = kernel_available()
-        && a.dtype() == DType::F32
+/// Whether `kernel` takes an `a · b` of these operands.
+fn applies(kernel: Option<Kernel>, a: &Tensor, b: &Tensor) -> Option<Kernel> {
+    let k = kernel?;
+    let ok = a.dtype() == DType::F32
         && b.dtype() == DType::F32
         && a.device().is_cpu()
         && b.device().is_cpu()
         && matches!((a.rank(), b.rank()), (2, 2) | (3, 3))
-        // Output layers (an action, a Q value): a 32-column panel would be mostly padding, and
-        // candle's kernel is faster there.
         && b.dims().last().is_some_and(|&n| n >= MIN_COLUMNS);
-    if !applies {
-        return a.matmul(b);
+    ok.then_some(k)
+}
+
+/// `a · b` with candle's broadcasting-free matmul semantics (`[.., m, k] · [.., k, n]`, equal
+/// batch dimensions), through this process's [`kernel`] where it applies.
+pub fn matmul(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    matmul_with(kernel(), a, b)
+}
+
+/// [`matmul`] with a given kernel (`None`: candle's); the kernel must be [`Kernel::supported`].
+pub fn matmul_with(kernel: Option<Kernel>, a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    match applies(kernel, a, b) {
+        // A shape error is reported by candle's matmul, in its words.
+        Some(k) => a.apply_op2(b, MatMul(k)).or_else(|_| a.matmul(b)),
+        None => a.matmul(b),
     }
-    // A shape error is reported by candle's matmul, in its words.
-    a.apply_op2(b, MatMul).or_else(|_| a.matmul(b))
+}
+
+/// `x · w + bias` (bias `[n]` for a `[m, k]·[k, n]` product, `[E, 1, n]` for an ensemble's), with
+/// the bias added in the kernel's last pass over C: the same bits as the product followed by
+/// `broadcast_add`, one pass and one allocation fewer.
+pub fn linear(x: &Tensor, w: &Tensor, bias: &Tensor) -> candle_core::Result<Tensor> {
+    linear_with(kernel(), x, w, bias)
+}
+
+/// [`linear`] with a given kernel (`None`: candle's matmul and `broadcast_add`).
+pub fn linear_with(
+    kernel: Option<Kernel>,
+    x: &Tensor,
+    w: &Tensor,
+    bias: &Tensor,
+) -> candle_core::Result<Tensor> {
+    let n = w.dims().last().copied().unwrap_or(0);
+    let bias_fits = bias.dtype() == DType::F32
+        && bias.device().is_cpu()
+        && match x.rank() {
+            2 => bias.dims() == [n],
+            _ => bias.dims() == [batch_count(x), 1, n],
+        };
+    match applies(kernel, x, w) {
+        Some(k) if bias_fits => x
+            .apply_op3(w, bias, MatMul(k))
+            .or_else(|_| matmul_with(kernel, x, w)?.broadcast_add(bias)),
+        _ => matmul_with(kernel, x, w)?.broadcast_add(bias),
+    }
+}
+
+fn batch_count(x: &Tensor) -> usize {
+    if x.rank() == 3 {
+        x.dims()[0]
+    } else {
+        1
+    }
 }
 
 /// The product as a candle op (forward on the CPU kernel, backward through [`matmul`] again).
-struct MatMul;
+struct MatMul(Kernel);
 
 /// Element (i, j) of a matrix is `data[offset + i·rs + j·cs]`.
 #[derive(Clone, Copy)]
@@ -81,7 +191,6 @@ impl View<'_> {
     }
 }
 
-/// (batch, rows, cols) and the element strides (batch, row, col) of a rank-2 or rank-3 layout.
 fn matrix_dims(layout: &Layout) -> Option<([usize; 3], [usize; 3])> {
     match (layout.dims(), layout.stride()) {
         ([r, c], [rs, cs]) => Some(([1, *r, *c], [0, *rs, *cs])),
@@ -90,19 +199,15 @@ fn matrix_dims(layout: &Layout) -> Option<([usize; 3], [usize; 3])> {
     }
 }
 
-impl CustomOp2 for MatMul {
-    fn name(&self) -> &'static str {
-        "gyro-avx512-matmul"
-    }
-
-    fn cpu_fwd(
+impl MatMul {
+    /// C = A·B (+ bias per batch), each batch through [`gemm`].
+    fn product(
         &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
+        (a, l1): (&CpuStorage, &Layout),
+        (b, l2): (&CpuStorage, &Layout),
+        bias: Option<(&CpuStorage, &Layout)>,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (CpuStorage::F32(a), CpuStorage::F32(b)) = (s1, s2) else {
+        let (CpuStorage::F32(a), CpuStorage::F32(b)) = (a, b) else {
             candle_core::bail!("gyro matmul: f32 operands only");
         };
         let (Some(([ba, m, k], [bsa, rsa, csa])), Some(([bb, k2, n], [bsb, rsb, csb]))) =
@@ -117,7 +222,18 @@ impl CustomOp2 for MatMul {
                 l2.dims()
             );
         }
-        let mut c = vec![0f32; ba * m * n];
+        let bias = match bias {
+            None => None,
+            Some((CpuStorage::F32(v), l)) => match l.contiguous_offsets() {
+                Some((s, e)) if e - s == ba * n => Some(&v[s..e]),
+                _ => candle_core::bail!("gyro matmul: a bias of {:?} for {n} columns", l.dims()),
+            },
+            Some(_) => candle_core::bail!("gyro matmul: an f32 bias only"),
+        };
+        // Not zeroed: every element is written before it is read (a KC block after the first,
+        // or the bias, adds to what the first block wrote).
+        let mut c: Vec<f32> = Vec::with_capacity(ba * m * n);
+        let base = c.as_mut_ptr();
         SCRATCH.with_borrow_mut(|scratch| {
             for batch in 0..ba {
                 let av = View {
@@ -132,23 +248,42 @@ impl CustomOp2 for MatMul {
                     rs: rsb,
                     cs: csb,
                 };
-                gemm(
-                    m,
-                    n,
-                    k,
-                    av,
-                    bv,
-                    &mut c[batch * m * n..(batch + 1) * m * n],
-                    scratch,
-                );
+                let bias = bias.map(|v| &v[batch * n..(batch + 1) * n]);
+                // SAFETY: batch·m·n + m·n ≤ the capacity.
+                let out = unsafe { base.add(batch * m * n) };
+                // SAFETY: `out` has room for m·n floats; gemm writes every one of them.
+                unsafe { gemm(self.0, (m, n, k), av, bv, bias, out, scratch) };
             }
         });
+        // SAFETY: every batch's m·n floats were written above.
+        unsafe { c.set_len(ba * m * n) };
         let shape: Shape = if l1.dims().len() == 2 {
             (m, n).into()
         } else {
             (ba, m, n).into()
         };
         Ok((CpuStorage::F32(c), shape))
+    }
+}
+
+/// Transposes the last two axes.
+fn last_two(t: &Tensor) -> candle_core::Result<Tensor> {
+    t.transpose(t.rank() - 2, t.rank() - 1)
+}
+
+impl CustomOp2 for MatMul {
+    fn name(&self) -> &'static str {
+        "gyro-matmul"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        self.product((s1, l1), (s2, l2), None)
     }
 
     fn bwd(
@@ -158,17 +293,47 @@ impl CustomOp2 for MatMul {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let last_two = |t: &Tensor| t.transpose(t.rank() - 2, t.rank() - 1);
         let ga = matmul(grad, &last_two(b)?)?;
         let gb = matmul(&last_two(a)?, grad)?;
         Ok((Some(ga), Some(gb)))
     }
 }
 
-/// Packing buffers, kept per thread so the K-step chains do not allocate them on every call.
+impl CustomOp3 for MatMul {
+    fn name(&self) -> &'static str {
+        "gyro-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        self.product((s1, l1), (s2, l2), Some((s3, l3)))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        bias: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let gx = matmul(grad, &last_two(w)?)?;
+        let gw = matmul(&last_two(x)?, grad)?;
+        let gb = grad.sum_keepdim(grad.rank() - 2)?.reshape(bias.shape())?;
+        Ok((Some(gx), Some(gw), Some(gb)))
+    }
+}
+
+/// The packing buffer, kept per thread so the K-step chains do not allocate it on every call.
 #[derive(Default)]
 struct Scratch {
-    a: Vec<f32>,
     b: Vec<f32>,
 }
 
@@ -176,210 +341,394 @@ thread_local! {
     static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::new(Scratch::default());
 }
 
-/// C (m×n, row-major, overwritten) = A (m×k) · B (k×n).
-fn gemm(m: usize, n: usize, k: usize, a: View, b: View, c: &mut [f32], scratch: &mut Scratch) {
-    debug_assert_eq!(c.len(), m * n);
+/// C (m×n, row-major, written) = A (m×k) · B (k×n) (+ bias, one per column).
+///
+/// A is never packed: the kernels broadcast its elements one at a time, which reads any strides
+/// (rows of a row-major A or columns of a transposed one) at the same speed. B is read in place
+/// where its rows are contiguous and a panel is full, and packed (zero-padded) otherwise.
+///
+/// # Safety
+/// `c` has room for m·n floats, which need not be initialized: every one is written.
+unsafe fn gemm(
+    kernel: Kernel,
+    (m, n, k): (usize, usize, usize),
+    a: View,
+    b: View,
+    bias: Option<&[f32]>,
+    c: *mut f32,
+    scratch: &mut Scratch,
+) {
+    debug_assert!(kernel.supported());
     if m == 0 || n == 0 {
         return;
     }
+    // SAFETY (for every use of `written`): called once all m·n floats of C are written.
+    let written = || unsafe { std::slice::from_raw_parts_mut(c, m * n) };
     if k == 0 {
-        c.fill(0.0);
+        // SAFETY: the caller's contract.
+        unsafe { std::ptr::write_bytes(c, 0, m * n) };
+        add_bias(written(), n, bias);
         return;
     }
+    // Every element the kernels read through raw pointers lies inside the operands' storage.
+    assert!(a.offset + (m - 1) * a.rs + (k - 1) * a.cs < a.data.len());
+    assert!(b.offset + (k - 1) * b.rs + (n - 1) * b.cs < b.data.len());
+    assert!(bias.is_none_or(|v| v.len() == n));
     if m == 1 && b.cs == 1 {
-        // Column sums (a ones row) and other thin products: padding to MR rows would waste the
-        // kernel, while B's rows stream contiguously.
-        // SAFETY: AVX-512F was checked before the op was applied.
-        unsafe { gemm_thin(m, n, k, a, b, c, &mut scratch.b) };
+        // Column sums (a ones row) and other thin products: padding to a tile's rows would waste
+        // the kernel, while B's rows stream contiguously.
+        // SAFETY: the kernel's CPU features were checked when it was chosen.
+        unsafe {
+            match kernel {
+                Kernel::Avx512 => thin_avx512(n, k, a, b, c, &mut scratch.b),
+                Kernel::Avx2Fma => thin_avx2(n, k, a, b, c, &mut scratch.b),
+                Kernel::Portable => thin_portable(n, k, a, b, c, &mut scratch.b),
+            }
+        }
+        add_bias(written(), n, bias);
         return;
     }
-    let panels = n.div_ceil(NR);
-    scratch.b.resize(KC * panels * NR, 0.0);
-    scratch.a.resize(MR * KC, 0.0);
+    let (mr_max, nr_max) = kernel.tile();
+    let panels = n.div_ceil(nr_max);
+    // Panels read in place: all of them where B's rows are contiguous, but the last if partial.
+    let direct = |j0: usize| b.cs == 1 && j0 + nr_max <= n;
+    scratch.b.resize(KC * nr_max * panels, 0.0);
     for k0 in (0..k).step_by(KC) {
         let kc = KC.min(k - k0);
-        pack_b(b, k0, kc, n, &mut scratch.b);
-        for i0 in (0..m).step_by(MR) {
-            let mr = MR.min(m - i0);
-            pack_a(a, i0, mr, k0, kc, &mut scratch.a);
+        let last_block = k0 + kc == k;
+        for p in 0..panels {
+            let j0 = p * nr_max;
+            if !direct(j0) {
+                let nr = nr_max.min(n - j0);
+                let out = &mut scratch.b[p * KC * nr_max..(p + 1) * KC * nr_max];
+                pack_b(b, k0, kc, j0, nr, nr_max, out);
+            }
+        }
+        // Row tiles outside, panels inside: a tile's rows of A stay in L1 while B's panels pass.
+        for i0 in (0..m).step_by(mr_max) {
+            let mr = mr_max.min(m - i0);
+            // Rows past the edge repeat the first row; their sums are not written.
+            let mut rows = [std::ptr::null::<f32>(); 8];
+            for (r, p) in rows.iter_mut().enumerate().take(mr_max) {
+                let i = i0 + if r < mr { r } else { 0 };
+                // SAFETY: (i, k0) is inside A (asserted above).
+                *p = unsafe { a.data.as_ptr().add(a.offset + i * a.rs + k0 * a.cs) };
+            }
+            let a_rows = Rows {
+                ptrs: rows,
+                step: a.cs,
+            };
             for p in 0..panels {
-                let j0 = p * NR;
-                let nr = NR.min(n - j0);
+                let j0 = p * nr_max;
+                let nr = nr_max.min(n - j0);
+                let panel = if direct(j0) {
+                    Panel {
+                        // SAFETY: (k0, j0) is inside B (asserted above).
+                        ptr: unsafe { b.data.as_ptr().add(b.offset + k0 * b.rs + j0) },
+                        step: b.rs,
+                    }
+                } else {
+                    Panel {
+                        ptr: scratch.b[p * KC * nr_max..].as_ptr(),
+                        step: nr_max,
+                    }
+                };
                 let tile = Tile {
-                    c: &mut c[i0 * n + j0..],
+                    // SAFETY: (i0, j0) is inside C.
+                    c: unsafe { c.add(i0 * n + j0) },
                     ldc: n,
                     rows: mr,
                     cols: nr,
                     accumulate: k0 > 0,
+                    bias: bias.filter(|_| last_block).map(|v| &v[j0..j0 + nr]),
                 };
-                // SAFETY: `kernel_available()` checked AVX-512F before the op was applied; the
-                // packed buffers hold kc·MR and kc·NR floats for this block.
-                unsafe { kernel_8x32(kc, &scratch.a, &scratch.b[p * KC * NR..], tile) };
-            }
-        }
-    }
-}
-
-/// C = A·B for one row and a row-contiguous B, as axpy updates over B's rows (compiled
-/// for AVX-512 so the loop vectorizes 16 wide). Each element is summed in the kernel's order —
-/// fused multiply-adds from zero within a KC block, blocks added in turn — so a row comes out the
-/// same whether it is multiplied alone or inside a larger batch.
-#[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f"))]
-unsafe fn gemm_thin(
-    m: usize,
-    n: usize,
-    k: usize,
-    a: View,
-    b: View,
-    c: &mut [f32],
-    block: &mut Vec<f32>,
-) {
-    block.resize(n, 0.0);
-    let block = &mut block[..n];
-    for i in 0..m {
-        let row = &mut c[i * n..(i + 1) * n];
-        for k0 in (0..k).step_by(KC) {
-            block.fill(0.0);
-            for p in k0..KC.min(k - k0) + k0 {
-                let x = a.at(i, p);
-                let start = b.offset + p * b.rs;
-                for (y, v) in block.iter_mut().zip(&b.data[start..start + n]) {
-                    *y = x.mul_add(*v, *y);
-                }
-            }
-            if k0 == 0 {
-                row.copy_from_slice(block);
-            } else {
-                for (y, v) in row.iter_mut().zip(block.iter()) {
-                    *y += *v;
+                // SAFETY: the kernel's CPU features were checked when it was chosen; `a_rows`
+                // and `panel` address kc products inside A and B (or the packed panel).
+                unsafe {
+                    match kernel {
+                        Kernel::Avx512 => kernel_avx512(kc, a_rows, panel, tile),
+                        Kernel::Avx2Fma => kernel_avx2(kc, a_rows, panel, tile),
+                        Kernel::Portable => kernel_portable(kc, a_rows, panel, tile),
+                    }
                 }
             }
         }
     }
 }
 
-/// B's rows k0..k0+kc as `panels` panels of kc × NR floats, zero-padded past column n.
-fn pack_b(b: View, k0: usize, kc: usize, n: usize, out: &mut [f32]) {
-    let panels = n.div_ceil(NR);
-    for p in 0..panels {
-        let j0 = p * NR;
-        let nr = NR.min(n - j0);
-        let panel = &mut out[p * KC * NR..p * KC * NR + kc * NR];
-        for kk in 0..kc {
-            let row = &mut panel[kk * NR..(kk + 1) * NR];
-            if b.cs == 1 {
-                let start = b.offset + (k0 + kk) * b.rs + j0;
-                row[..nr].copy_from_slice(&b.data[start..start + nr]);
-            } else {
-                for (j, v) in row[..nr].iter_mut().enumerate() {
-                    *v = b.at(k0 + kk, j0 + j);
-                }
+/// A tile's rows of A: row r's product kk is `*ptrs[r].add(kk · step)`.
+#[derive(Clone, Copy)]
+struct Rows {
+    ptrs: [*const f32; 8],
+    step: usize,
+}
+
+/// A panel of B: product kk's columns start at `ptr.add(kk · step)`, contiguous.
+#[derive(Clone, Copy)]
+struct Panel {
+    ptr: *const f32,
+    step: usize,
+}
+
+fn add_bias(c: &mut [f32], n: usize, bias: Option<&[f32]>) {
+    if let Some(bias) = bias {
+        for row in c.chunks_exact_mut(n) {
+            for (y, b) in row.iter_mut().zip(bias) {
+                *y += *b;
             }
-            row[nr..].fill(0.0);
         }
     }
 }
 
-/// A's rows i0..i0+mr, columns k0..k0+kc as kc groups of MR floats, zero-padded past row mr.
-fn pack_a(a: View, i0: usize, mr: usize, k0: usize, kc: usize, out: &mut [f32]) {
+/// C = A·B for one row and a row-contiguous B, as axpy updates over B's rows, each element summed
+/// in the kernels' order (fused multiply-adds from zero within a KC block, blocks added in turn).
+/// Compiled once per instruction set so the loop vectorizes at its width.
+macro_rules! thin_product {
+    ($name:ident $(, $feature:literal)?) => {
+        $(#[cfg_attr(target_arch = "x86_64", target_feature(enable = $feature))])?
+        unsafe fn $name(n: usize, k: usize, a: View, b: View, c: *mut f32, block: &mut Vec<f32>) {
+            block.resize(n, 0.0);
+            let block = &mut block[..n];
+            for k0 in (0..k).step_by(KC) {
+                block.fill(0.0);
+                for p in k0..KC.min(k - k0) + k0 {
+                    let x = a.at(0, p);
+                    let start = b.offset + p * b.rs;
+                    for (y, v) in block.iter_mut().zip(&b.data[start..start + n]) {
+                        *y = x.mul_add(*v, *y);
+                    }
+                }
+                if k0 == 0 {
+                    // SAFETY: `c` has room for the row (the caller's contract).
+                    unsafe { std::ptr::copy_nonoverlapping(block.as_ptr(), c, n) };
+                } else {
+                    // SAFETY: the first block wrote the row.
+                    let row = unsafe { std::slice::from_raw_parts_mut(c, n) };
+                    for (y, v) in row.iter_mut().zip(block.iter()) {
+                        *y += *v;
+                    }
+                }
+            }
+        }
+    };
+}
+thin_product!(thin_avx512, "avx512f");
+thin_product!(thin_avx2, "avx2,fma");
+thin_product!(thin_portable);
+
+/// B's rows k0..k0+kc, columns j0..j0+nr as kc rows of nr_max floats, zero-padded past nr
+/// (panel p of the packing buffer).
+fn pack_b(b: View, k0: usize, kc: usize, j0: usize, nr: usize, nr_max: usize, out: &mut [f32]) {
     for kk in 0..kc {
-        let group = &mut out[kk * MR..(kk + 1) * MR];
-        for (r, v) in group.iter_mut().enumerate() {
-            *v = if r < mr { a.at(i0 + r, k0 + kk) } else { 0.0 };
+        let row = &mut out[kk * nr_max..(kk + 1) * nr_max];
+        if b.cs == 1 {
+            let start = b.offset + (k0 + kk) * b.rs + j0;
+            row[..nr].copy_from_slice(&b.data[start..start + nr]);
+        } else {
+            for (j, v) in row[..nr].iter_mut().enumerate() {
+                *v = b.at(k0 + kk, j0 + j);
+            }
         }
+        row[nr..].fill(0.0);
     }
 }
 
-/// Where one kernel call writes: `rows × cols` of C from `c[0]`, row stride `ldc`.
+/// Where one kernel call writes: `rows × cols` of C from `c`, row stride `ldc` (uninitialized
+/// unless `accumulate`).
 struct Tile<'a> {
-    c: &'a mut [f32],
+    c: *mut f32,
     ldc: usize,
     rows: usize,
     cols: usize,
+    /// Add to what C holds (a later KC block) rather than overwrite it.
     accumulate: bool,
+    /// Added after the sum (the last KC block only), `cols` long.
+    bias: Option<&'a [f32]>,
 }
 
+impl Tile<'_> {
+    fn check(&self, (mr, nr): (usize, usize)) {
+        assert!(self.rows <= mr && self.cols <= nr && self.rows > 0 && self.cols > 0);
+        assert!(self.cols <= self.ldc);
+        assert!(self.bias.is_none_or(|b| b.len() == self.cols));
+    }
+
+    /// Writes row r's sums (`acc[..cols]`), after what C holds and before the bias: the one
+    /// order every kernel follows.
+    ///
+    /// # Safety
+    /// Row r of the tile lies inside C.
+    #[inline(always)]
+    unsafe fn finish_row(&mut self, r: usize, acc: &[f32]) {
+        // SAFETY: the caller's contract.
+        let row = unsafe { self.c.add(r * self.ldc) };
+        for (j, &sum) in acc.iter().enumerate().take(self.cols) {
+            let mut v = sum;
+            // SAFETY: j < cols, inside the row; read only once an earlier block wrote it.
+            unsafe {
+                if self.accumulate {
+                    v += *row.add(j);
+                }
+                if let Some(b) = self.bias {
+                    v += b[j];
+                }
+                row.add(j).write(v);
+            }
+        }
+    }
+}
+
+/// The reference kernel: each element a chain of `mul_add` from zero, as the SIMD lanes do.
+///
+/// # Safety
+/// `a` and `b` address `kc` products of the tile's rows and columns; the tile lies inside C.
+unsafe fn kernel_portable(kc: usize, a: Rows, b: Panel, mut tile: Tile) {
+    tile.check(Kernel::Portable.tile());
+    let mut acc = [0f32; 16];
+    for r in 0..tile.rows {
+        for (j, s) in acc.iter_mut().enumerate().take(tile.cols) {
+            let mut sum = 0f32;
+            for kk in 0..kc {
+                // SAFETY: the caller's contract.
+                let (x, y) = unsafe { (*a.ptrs[r].add(kk * a.step), *b.ptr.add(kk * b.step + j)) };
+                sum = x.mul_add(y, sum);
+            }
+            *s = sum;
+        }
+        // SAFETY: r < rows, inside C (the caller's contract).
+        unsafe { tile.finish_row(r, &acc) };
+    }
+}
+
+/// 8×32 tiles: 16 zmm accumulators, two B loads and eight broadcasts of A per product.
+///
+/// # Safety
+/// AVX-512F; `a` and `b` address `kc` products of 8 rows and 32 columns; the tile lies inside C.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn kernel_8x32(kc: usize, ap: &[f32], bp: &[f32], tile: Tile) {
+unsafe fn kernel_avx512(kc: usize, a: Rows, b: Panel, mut tile: Tile) {
     use std::arch::x86_64::*;
-    assert!(ap.len() >= kc * MR && bp.len() >= kc * NR);
-    assert!(tile.rows <= MR && tile.cols <= NR && tile.rows > 0 && tile.cols > 0);
-    assert!(tile.c.len() >= (tile.rows - 1) * tile.ldc + tile.cols);
-    let a = ap.as_ptr();
-    let b = bp.as_ptr();
-    macro_rules! zero {
-        () => {
-            _mm512_setzero_ps()
-        };
-    }
-    let (mut c00, mut c01, mut c10, mut c11) = (zero!(), zero!(), zero!(), zero!());
-    let (mut c20, mut c21, mut c30, mut c31) = (zero!(), zero!(), zero!(), zero!());
-    let (mut c40, mut c41, mut c50, mut c51) = (zero!(), zero!(), zero!(), zero!());
-    let (mut c60, mut c61, mut c70, mut c71) = (zero!(), zero!(), zero!(), zero!());
+    const NR: usize = 32;
+    const MR: usize = 8;
+    tile.check((MR, NR));
+    let mut c = [[_mm512_setzero_ps(); 2]; MR];
     for kk in 0..kc {
-        // SAFETY: kk < kc and the asserts above bound every read.
+        // SAFETY: the caller's contract.
         unsafe {
-            let b0 = _mm512_loadu_ps(b.add(kk * NR));
-            let b1 = _mm512_loadu_ps(b.add(kk * NR + 16));
-            let ak = a.add(kk * MR);
-            macro_rules! row {
-                ($r:expr, $x0:ident, $x1:ident) => {
-                    let ar = _mm512_set1_ps(*ak.add($r));
-                    $x0 = _mm512_fmadd_ps(ar, b0, $x0);
-                    $x1 = _mm512_fmadd_ps(ar, b1, $x1);
-                };
+            let bk = b.ptr.add(kk * b.step);
+            let b0 = _mm512_loadu_ps(bk);
+            let b1 = _mm512_loadu_ps(bk.add(16));
+            for (r, cr) in c.iter_mut().enumerate() {
+                let ar = _mm512_set1_ps(*a.ptrs[r].add(kk * a.step));
+                cr[0] = _mm512_fmadd_ps(ar, b0, cr[0]);
+                cr[1] = _mm512_fmadd_ps(ar, b1, cr[1]);
             }
-            row!(0, c00, c01);
-            row!(1, c10, c11);
-            row!(2, c20, c21);
-            row!(3, c30, c31);
-            row!(4, c40, c41);
-            row!(5, c50, c51);
-            row!(6, c60, c61);
-            row!(7, c70, c71);
         }
     }
-    let rows = [
-        (c00, c01),
-        (c10, c11),
-        (c20, c21),
-        (c30, c31),
-        (c40, c41),
-        (c50, c51),
-        (c60, c61),
-        (c70, c71),
-    ];
-    let lanes = |n: usize| -> __mmask16 {
-        if n >= 16 {
-            0xFFFF
-        } else {
-            ((1u32 << n) - 1) as __mmask16
+    if tile.rows == MR && tile.cols == NR {
+        let out = tile.c;
+        let bias = tile.bias.map(|v| v.as_ptr());
+        for (r, cr) in c.iter().enumerate() {
+            // SAFETY: a full tile: row r's 32 columns are inside C (the caller's contract), the bias
+            // holds 32 floats.
+            unsafe {
+                let p = out.add(r * tile.ldc);
+                let (mut y0, mut y1) = (cr[0], cr[1]);
+                if tile.accumulate {
+                    y0 = _mm512_add_ps(y0, _mm512_loadu_ps(p));
+                    y1 = _mm512_add_ps(y1, _mm512_loadu_ps(p.add(16)));
+                }
+                if let Some(bias) = bias {
+                    y0 = _mm512_add_ps(y0, _mm512_loadu_ps(bias));
+                    y1 = _mm512_add_ps(y1, _mm512_loadu_ps(bias.add(16)));
+                }
+                _mm512_storeu_ps(p, y0);
+                _mm512_storeu_ps(p.add(16), y1);
+            }
         }
-    };
-    let m0 = lanes(tile.cols);
-    let m1 = lanes(tile.cols.saturating_sub(16));
-    let c = tile.c.as_mut_ptr();
-    for (r, (x0, x1)) in rows.into_iter().enumerate().take(tile.rows) {
-        // SAFETY: row r < rows and the masks cover only columns < cols, inside `tile.c`.
+        return;
+    }
+    let mut spill = [0f32; NR];
+    for (r, cr) in c.iter().enumerate().take(tile.rows) {
+        // SAFETY: `spill` holds 32 floats.
         unsafe {
-            let p = c.add(r * tile.ldc);
-            let (mut y0, mut y1) = (x0, x1);
-            if tile.accumulate {
-                y0 = _mm512_add_ps(y0, _mm512_maskz_loadu_ps(m0, p));
-                y1 = _mm512_add_ps(y1, _mm512_maskz_loadu_ps(m1, p.add(16)));
-            }
-            _mm512_mask_storeu_ps(p, m0, y0);
-            if m1 != 0 {
-                _mm512_mask_storeu_ps(p.add(16), m1, y1);
+            _mm512_storeu_ps(spill.as_mut_ptr(), cr[0]);
+            _mm512_storeu_ps(spill.as_mut_ptr().add(16), cr[1]);
+        }
+        // SAFETY: r < rows, inside C (the caller's contract).
+        unsafe { tile.finish_row(r, &spill) };
+    }
+}
+
+/// 6×16 tiles: 12 ymm accumulators, two B loads and six broadcasts of A per product.
+///
+/// # Safety
+/// AVX2 and FMA; `a` and `b` address `kc` products of 6 rows and 16 columns; the tile lies
+/// inside C.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn kernel_avx2(kc: usize, a: Rows, b: Panel, mut tile: Tile) {
+    use std::arch::x86_64::*;
+    const NR: usize = 16;
+    const MR: usize = 6;
+    tile.check((MR, NR));
+    let mut c = [[_mm256_setzero_ps(); 2]; MR];
+    for kk in 0..kc {
+        // SAFETY: the caller's contract.
+        unsafe {
+            let bk = b.ptr.add(kk * b.step);
+            let b0 = _mm256_loadu_ps(bk);
+            let b1 = _mm256_loadu_ps(bk.add(8));
+            for (r, cr) in c.iter_mut().enumerate() {
+                let ar = _mm256_broadcast_ss(&*a.ptrs[r].add(kk * a.step));
+                cr[0] = _mm256_fmadd_ps(ar, b0, cr[0]);
+                cr[1] = _mm256_fmadd_ps(ar, b1, cr[1]);
             }
         }
+    }
+    if tile.rows == MR && tile.cols == NR {
+        let out = tile.c;
+        let bias = tile.bias.map(|v| v.as_ptr());
+        for (r, cr) in c.iter().enumerate() {
+            // SAFETY: a full tile: row r's 16 columns are inside C (the caller's contract), the bias
+            // holds 16 floats.
+            unsafe {
+                let p = out.add(r * tile.ldc);
+                let (mut y0, mut y1) = (cr[0], cr[1]);
+                if tile.accumulate {
+                    y0 = _mm256_add_ps(y0, _mm256_loadu_ps(p));
+                    y1 = _mm256_add_ps(y1, _mm256_loadu_ps(p.add(8)));
+                }
+                if let Some(bias) = bias {
+                    y0 = _mm256_add_ps(y0, _mm256_loadu_ps(bias));
+                    y1 = _mm256_add_ps(y1, _mm256_loadu_ps(bias.add(8)));
+                }
+                _mm256_storeu_ps(p, y0);
+                _mm256_storeu_ps(p.add(8), y1);
+            }
+        }
+        return;
+    }
+    let mut spill = [0f32; NR];
+    for (r, cr) in c.iter().enumerate().take(tile.rows) {
+        // SAFETY: `spill` holds 16 floats.
+        unsafe {
+            _mm256_storeu_ps(spill.as_mut_ptr(), cr[0]);
+            _mm256_storeu_ps(spill.as_mut_ptr().add(8), cr[1]);
+        }
+        // SAFETY: r < rows, inside C (the caller's contract).
+        unsafe { tile.finish_row(r, &spill) };
     }
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-unsafe fn kernel_8x32(_kc: usize, _ap: &[f32], _bp: &[f32], _tile: Tile) {
-    unreachable!("the AVX-512 kernel is only selected on x86_64")
+unsafe fn kernel_avx512(_: usize, _: Rows, _: Panel, _: Tile) {
+    unreachable!("the AVX-512 kernel is only chosen on x86_64")
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn kernel_avx2(_: usize, _: Rows, _: Panel, _: Tile) {
+    unreachable!("the AVX2 kernel is only chosen on x86_64")
 }
 
 #[cfg(test)]
@@ -433,62 +782,181 @@ mod tests {
         }
     }
 
+    /// Every kernel this CPU runs (the portable one always), and candle's matmul as `None`.
+    fn kernels() -> Vec<Option<Kernel>> {
+        let mut all = vec![None, Some(Kernel::Portable)];
+        for k in [Kernel::Avx2Fma, Kernel::Avx512] {
+            if k.supported() {
+                all.push(Some(k));
+            } else {
+                eprintln!("this CPU has no {}: its kernel is not exercised", k.name());
+            }
+        }
+        all
+    }
+
+    /// Shapes at the edges of every kernel's blocking (m around 6 and 8, n around 16 and 32, k
+    /// around KC), a thin row, a narrow output.
+    const SHAPES: [(usize, usize, usize); 9] = [
+        (1, 1, 1),
+        (7, 3, 31),
+        (6, 17, 16),
+        (8, 256, 32),
+        (9, 257, 33),
+        (13, 300, 47),
+        (17, 513, 65),
+        (256, 9, 256),
+        (3, 600, 2),
+    ];
+
     #[test]
     fn products_match_the_triple_loop_at_awkward_shapes_and_strides() {
-        if !kernel_available() {
-            eprintln!("no AVX-512 here: only the fallback is exercised");
+        for kernel in kernels() {
+            let mm = |a: &Tensor, b: &Tensor| matmul_with(kernel, a, b).unwrap();
+            for (m, k, n) in SHAPES {
+                let a = random(&[m, k], (m * 1000 + k) as u64);
+                let b = random(&[k, n], (n * 1000 + k) as u64 + 7);
+                let want = naive(&a, &b);
+                assert_close(&mm(&a, &b), &want, k);
+                // Transposed views (as the backward passes use them): (aᵀ)ᵀ and (bᵀ)ᵀ.
+                let at = a.t().unwrap().contiguous().unwrap();
+                let bt = b.t().unwrap().contiguous().unwrap();
+                assert_close(&mm(&at.t().unwrap(), &bt.t().unwrap()), &want, k);
+            }
+            // Ensembles: batched, and a broadcast (stride-0) batch operand.
+            let a = random(&[3, 20, 40], 1);
+            let b = random(&[3, 40, 50], 2);
+            assert_close(&mm(&a, &b), &naive(&a, &b), 40);
+            let x = random(&[1, 20, 40], 3).broadcast_as((3, 20, 40)).unwrap();
+            assert_close(&mm(&x, &b), &naive(&x.contiguous().unwrap(), &b), 40);
+            // A column-sum shape: one row of ones.
+            let ones = Tensor::ones((1, 300), DType::F32, &Device::Cpu).unwrap();
+            let g = random(&[300, 70], 4);
+            assert_close(&mm(&ones, &g), &naive(&ones, &g), 300);
         }
-        // Edges of every blocking size: m around MR, n around NR, k around KC.
-        for (m, k, n) in [
-            (1, 1, 1),
-            (7, 3, 31),
-            (8, 256, 32),
-            (9, 257, 33),
-            (17, 513, 65),
-            (256, 9, 256),
-            (3, 600, 2),
-        ] {
-            let a = random(&[m, k], (m * 1000 + k) as u64);
-            let b = random(&[k, n], (n * 1000 + k) as u64 + 7);
-            let want = naive(&a, &b);
-            assert_close(&matmul(&a, &b).unwrap(), &want, k);
-            // Transposed views (as the backward passes use them): (aᵀ)ᵀ and (bᵀ)ᵀ.
+    }
+
+    fn bits(t: &Tensor) -> Vec<u32> {
+        let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        v.into_iter().map(f32::to_bits).collect()
+    }
+
+    #[test]
+    fn every_simd_kernel_gives_the_portable_kernels_bits() {
+        let simd: Vec<Kernel> = [Kernel::Avx2Fma, Kernel::Avx512]
+            .into_iter()
+            .filter(|k| k.supported())
+            .collect();
+        let portable = Some(Kernel::Portable);
+        for (m, k, n) in SHAPES.into_iter().chain([(1, 700, 300), (40, 64, 64)]) {
+            let a = random(&[m, k], (m * 31 + k) as u64);
+            let b = random(&[k, n], (n * 17 + k) as u64);
+            let bias = random(&[n], n as u64);
             let at = a.t().unwrap().contiguous().unwrap();
-            let bt = b.t().unwrap().contiguous().unwrap();
-            assert_close(
-                &matmul(&at.t().unwrap(), &bt.t().unwrap()).unwrap(),
-                &want,
-                k,
-            );
+            let want = bits(&matmul_with(portable, &a, &b).unwrap());
+            let want_t = bits(&matmul_with(portable, &at.t().unwrap(), &b).unwrap());
+            let want_bias = bits(&linear_with(portable, &a, &b, &bias).unwrap());
+            for &kernel in &simd {
+                let got = matmul_with(Some(kernel), &a, &b).unwrap();
+                assert_eq!(bits(&got), want, "{} at {m}×{k}·{k}×{n}", kernel.name());
+                let got = matmul_with(Some(kernel), &at.t().unwrap(), &b).unwrap();
+                assert_eq!(bits(&got), want_t, "{} on a transposed view", kernel.name());
+                let got = linear_with(Some(kernel), &a, &b, &bias).unwrap();
+                assert_eq!(bits(&got), want_bias, "{} with a bias", kernel.name());
+            }
         }
-        // Ensembles: batched, and a broadcast (stride-0) batch operand.
-        let a = random(&[3, 20, 40], 1);
-        let b = random(&[3, 40, 50], 2);
-        assert_close(&matmul(&a, &b).unwrap(), &naive(&a, &b), 40);
-        let x = random(&[1, 20, 40], 3).broadcast_as((3, 20, 40)).unwrap();
-        assert_close(
-            &matmul(&x, &b).unwrap(),
-            &naive(&x.contiguous().unwrap(), &b),
-            40,
-        );
-        // A column-sum shape: one row of ones.
-        let ones = Tensor::ones((1, 300), DType::F32, &Device::Cpu).unwrap();
-        let g = random(&[300, 70], 4);
-        assert_close(&matmul(&ones, &g).unwrap(), &naive(&ones, &g), 300);
+        // An ensemble with its [E, 1, n] biases.
+        let x = random(&[4, 30, 20], 21);
+        let w = random(&[4, 20, 40], 22);
+        let bias = random(&[4, 1, 40], 23);
+        let want = bits(&linear_with(portable, &x, &w, &bias).unwrap());
+        for &kernel in &simd {
+            let got = linear_with(Some(kernel), &x, &w, &bias).unwrap();
+            assert_eq!(bits(&got), want, "{} ensemble", kernel.name());
+        }
+    }
+
+    #[test]
+    fn linear_is_the_product_then_the_bias_bit_for_bit_and_differentiates_like_candle() {
+        for kernel in kernels() {
+            for (x, w, bias) in [
+                (random(&[37, 9], 1), random(&[9, 64], 2), random(&[64], 3)),
+                (
+                    random(&[5, 300], 4),
+                    random(&[300, 20], 5),
+                    random(&[20], 6),
+                ),
+                (random(&[1, 64], 7), random(&[64, 64], 8), random(&[64], 9)),
+                (
+                    random(&[3, 11, 9], 10),
+                    random(&[3, 9, 32], 11),
+                    random(&[3, 1, 32], 12),
+                ),
+                (
+                    random(&[11, 64], 13),
+                    random(&[64, 2], 14),
+                    random(&[2], 15),
+                ),
+            ] {
+                let fused = linear_with(kernel, &x, &w, &bias).unwrap();
+                let apart = matmul_with(kernel, &x, &w)
+                    .unwrap()
+                    .broadcast_add(&bias)
+                    .unwrap();
+                assert_eq!(bits(&fused), bits(&apart), "{kernel:?} at {:?}", x.dims());
+                // Gradients of ⟨v, x·w + b⟩ against candle's own ops.
+                let vars = [&x, &w, &bias].map(|t| Var::from_tensor(t).unwrap());
+                let v = random(fused.dims(), 99);
+                let grads = |y: Tensor| y.mul(&v).unwrap().sum_all().unwrap().backward().unwrap();
+                let [xv, wv, bv] = &vars;
+                let ours = grads(linear_with(kernel, xv, wv, bv).unwrap());
+                let theirs = grads(
+                    xv.as_tensor()
+                        .matmul(wv.as_tensor())
+                        .unwrap()
+                        .broadcast_add(bv.as_tensor())
+                        .unwrap(),
+                );
+                for var in &vars {
+                    let p: Vec<f32> = ours
+                        .get(var)
+                        .unwrap()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1()
+                        .unwrap();
+                    let q: Vec<f32> = theirs
+                        .get(var)
+                        .unwrap()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1()
+                        .unwrap();
+                    assert_eq!(ours.get(var).unwrap().dims(), var.dims());
+                    for (p, q) in p.iter().zip(&q) {
+                        assert!((p - q).abs() < 1e-4 * q.abs().max(1.0), "{p} vs {q}");
+                    }
+                }
+            }
+        }
     }
 
     #[test]
     fn a_row_is_the_same_alone_and_inside_a_batch() {
-        for k in [5, 256, 300] {
+        for (kernel, k) in kernels()
+            .into_iter()
+            .skip(1)
+            .flat_map(|kn| [5, 256, 300].map(|k| (kn, k)))
+        {
             let a = random(&[19, k], 11);
             let b = random(&[k, 70], 12);
-            let all: Vec<Vec<f32>> = matmul(&a, &b).unwrap().to_vec2().unwrap();
+            let all: Vec<Vec<f32>> = matmul_with(kernel, &a, &b).unwrap().to_vec2().unwrap();
             for (i, want) in all.iter().enumerate() {
-                let one: Vec<Vec<f32>> = matmul(&a.narrow(0, i, 1).unwrap(), &b)
+                let one: Vec<Vec<f32>> = matmul_with(kernel, &a.narrow(0, i, 1).unwrap(), &b)
                     .unwrap()
                     .to_vec2()
                     .unwrap();
-                assert_eq!(&one[0], want, "row {i}, k = {k}");
+                assert_eq!(&one[0], want, "{kernel:?}: row {i}, k = {k}");
             }
         }
     }
@@ -556,7 +1024,8 @@ mod tests {
         }
     }
 
-    /// `cargo test --release -p gyro-learner gemm_speed -- --ignored --nocapture`
+    /// `RAYON_NUM_THREADS=1 cargo test --release -p gyro-learner gemm_speed -- --ignored --nocapture`
+    /// (one thread, as `gyro-server` runs candle's matmul)
     #[test]
     #[ignore]
     fn gemm_speed() {
@@ -569,36 +1038,40 @@ mod tests {
             }
             t.elapsed().as_secs_f64() / reps as f64
         };
+        // The 64×2 default's products (forward, input and weight gradients), then larger ones.
         for (m, k, n) in [
+            (256, 11, 64),
+            (256, 64, 64),
+            (256, 64, 2),
+            (256, 2, 64),
+            (64, 256, 64),
+            (64, 256, 2),
+            (1, 256, 64),
+            (2560, 64, 64),
+            (256, 128, 128),
             (256, 256, 256),
             (2560, 256, 256),
             (256, 2560, 256),
-            (256, 9, 256),
-            (256, 128, 128),
-            (2560, 128, 128),
-            (128, 2560, 128),
-            (256, 11, 128),
             (256, 128, 2),
             (2560, 128, 2),
             (2, 2560, 128),
-            (1, 2560, 128),
         ] {
             let a = random(&[m, k], 1);
             let b = random(&[k, n], 2);
             let flop = 2.0 * (m * k * n) as f64;
-            let ours = time(&|| {
-                matmul(&a, &b).unwrap();
-            });
-            let theirs = time(&|| {
-                a.matmul(&b).unwrap();
-            });
-            println!(
-                "{m}×{k}·{k}×{n}: ours {:.1} GFLOP/s ({:.3} ms), candle {:.1} GFLOP/s ({:.3} ms)",
-                flop / ours / 1e9,
-                ours * 1e3,
-                flop / theirs / 1e9,
-                theirs * 1e3
-            );
+            let mut line = format!("{m}×{k}·{k}×{n}:");
+            for kernel in kernels() {
+                let seconds = time(&|| {
+                    matmul_with(kernel, &a, &b).unwrap();
+                });
+                let name = kernel.map_or("candle", Kernel::name);
+                line += &format!(
+                    " {name} {:.1} GFLOP/s ({:.3} ms);",
+                    flop / seconds / 1e9,
+                    seconds * 1e3
+                );
+            }
+            println!("{line}");
         }
     }
 }

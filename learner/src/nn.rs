@@ -426,7 +426,8 @@ pub struct MlpWeights {
 
 /// What the hand-written reverse pass keeps of one hidden layer.
 struct HiddenTape {
-    z: Tensor,
+    /// The activation's derivative at the pre-activations (what the reverse pass multiplies by).
+    slope: Tensor,
     /// (normalized activations, 1/√(var + eps)) when the layer has a LayerNorm.
     ln: Option<(Tensor, Tensor)>,
 }
@@ -467,7 +468,7 @@ impl Tape {
         let hidden = (0..tapes[0].hidden.len())
             .map(|i| {
                 Ok(HiddenTape {
-                    z: cat(&|t: &Tape| &t.hidden[i].z)?,
+                    slope: cat(&|t: &Tape| &t.hidden[i].slope)?,
                     ln: match &tapes[0].hidden[i].ln {
                         Some(_) => {
                             let ok = tapes.iter().all(|t| t.hidden[i].ln.is_some());
@@ -525,15 +526,13 @@ pub fn concat_inputs(inputs: &[&Tensor]) -> Result<Tensor> {
 }
 
 fn linear(x: &Tensor, w: &Tensor, b: &Tensor, layer: usize) -> Result<Tensor> {
-    gemm::matmul(x, w)
-        .and_then(|y| y.broadcast_add(b))
-        .with_ctx(|| {
-            format!(
-                "linear layer {layer}: input {:?}, weight {:?}",
-                x.dims(),
-                w.dims()
-            )
-        })
+    gemm::linear(x, w, b).with_ctx(|| {
+        format!(
+            "linear layer {layer}: input {:?}, weight {:?}",
+            x.dims(),
+            w.dims()
+        )
+    })
 }
 
 fn activate(z: &Tensor, act: Activation) -> Result<Tensor> {
@@ -543,11 +542,18 @@ fn activate(z: &Tensor, act: Activation) -> Result<Tensor> {
     }
 }
 
-fn activate_backward(z: &Tensor, grad: &Tensor, act: Activation) -> Result<Tensor> {
+/// The activation and its derivative at `z` (GELU's from one tanh per element), for the taped
+/// passes.
+fn activate_taped(z: &Tensor, act: Activation) -> Result<(Tensor, Tensor)> {
     match act {
-        Activation::Gelu => ops::gelu_backward(z, grad),
-        Activation::Relu => ops::relu_backward(z, grad),
+        Activation::Gelu => ops::gelu_with_slope(z),
+        Activation::Relu => Ok((z.relu().ctx("relu")?, ops::relu_slope(z)?)),
     }
+}
+
+/// `grad ⊙ slope`: the same bits as `ops::gelu_backward(z, grad)` (or `relu_backward`).
+fn activate_backward(slope: &Tensor, grad: &Tensor) -> Result<Tensor> {
+    grad.mul(slope).ctx("reverse pass through the activation")
 }
 
 /// LayerNorm over the last axis with the operations of `candle_nn::ops::layer_norm_slow`, in the
@@ -738,19 +744,19 @@ impl MlpWeights {
                 y = Some(z);
                 break;
             }
-            let a = activate(&z, self.activation)?;
+            let (a, slope) = activate_taped(&z, self.activation)?;
             match &l.ln {
                 Some((s, b)) => {
                     let (out, xhat, inv) =
                         layer_norm_taped(&a, s, b).with_ctx(|| format!("layer norm {i}"))?;
                     tape.push(HiddenTape {
-                        z,
+                        slope,
                         ln: Some((xhat, inv)),
                     });
                     h = out;
                 }
                 None => {
-                    tape.push(HiddenTape { z, ln: None });
+                    tape.push(HiddenTape { slope, ln: None });
                     h = a;
                 }
             }
@@ -770,7 +776,7 @@ impl MlpWeights {
                 g = layer_norm_backward(&g, xhat, inv, s)
                     .with_ctx(|| format!("reverse pass through layer norm {i}"))?;
             }
-            g = activate_backward(&tape[i].z, &g, self.activation)?;
+            g = activate_backward(&tape[i].slope, &g)?;
             g = gemm::matmul(&g, &wt(i)?).with_ctx(|| format!("reverse pass through layer {i}"))?;
         }
         if broadcast {
@@ -795,19 +801,19 @@ impl MlpWeights {
             if i == last {
                 return Ok((z, Tape { inputs, hidden }));
             }
-            let a = activate(&z, self.activation)?;
+            let (a, slope) = activate_taped(&z, self.activation)?;
             h = match &l.ln {
                 Some((s, b)) => {
                     let (out, xhat, inv) =
                         layer_norm_taped(&a, s, b).with_ctx(|| format!("layer norm {i}"))?;
                     hidden.push(HiddenTape {
-                        z,
+                        slope,
                         ln: Some((xhat, inv)),
                     });
                     out
                 }
                 None => {
-                    hidden.push(HiddenTape { z, ln: None });
+                    hidden.push(HiddenTape { slope, ln: None });
                     a
                 }
             };
@@ -855,7 +861,7 @@ impl MlpWeights {
                     g = layer_norm_backward(&g, xhat, inv, s)
                         .with_ctx(|| format!("reverse pass through layer norm {i}"))?;
                 }
-                g = activate_backward(&tape.hidden[i].z, &g, self.activation)?;
+                g = activate_backward(&tape.hidden[i].slope, &g)?;
             }
             let gw = weight_grad(i, &g)?;
             let gb = column_sums(&g)?;

@@ -10,7 +10,7 @@
 //! partial gradient. On devices other than the CPU, [`gelu`] falls back to candle's op.
 
 use candle_core::backend::BackendStorage;
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Shape, Tensor};
 
 use crate::error::{Context, Result};
 
@@ -55,7 +55,7 @@ fn tanh_f64(x: f64) -> f64 {
 }
 
 macro_rules! gelu_kernels {
-    ($fwd:ident, $deriv:ident, $t:ty, $tanh:ident) => {
+    ($fwd:ident, $deriv:ident, $both:ident, $t:ty, $tanh:ident) => {
         #[inline(always)]
         pub(crate) fn $fwd(x: $t) -> $t {
             let c = SQRT_2_OVER_PI as $t;
@@ -69,10 +69,127 @@ macro_rules! gelu_kernels {
             let t = $tanh(c * x * (1.0 + a * x * x));
             0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * c * (1.0 + 3.0 * a * x * x)
         }
+        /// Both of the above from one tanh, with the same expressions (so the same bits).
+        #[inline(always)]
+        #[allow(dead_code, reason = "f64 takes the two-pass path")]
+        fn $both(x: $t) -> ($t, $t) {
+            let c = SQRT_2_OVER_PI as $t;
+            let a = GELU_A as $t;
+            let t = $tanh(c * x * (1.0 + a * x * x));
+            (
+                0.5 * x * (1.0 + t),
+                0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * c * (1.0 + 3.0 * a * x * x),
+            )
+        }
     };
 }
-gelu_kernels!(gelu_f32, gelu_deriv_f32, f32, tanh_f32);
-gelu_kernels!(gelu_f64, gelu_deriv_f64, f64, tanh_f64);
+gelu_kernels!(gelu_f32, gelu_deriv_f32, gelu_and_slope_f32, f32, tanh_f32);
+gelu_kernels!(gelu_f64, gelu_deriv_f64, gelu_and_slope_f64, f64, tanh_f64);
+
+/// The f32 loops compiled for each instruction set, chosen at run time. Rust never fuses a
+/// multiply and an add on its own, so every variant computes the portable loop's bits, only
+/// more lanes at a time (tested).
+mod gelu_loops {
+    use super::{gelu_and_slope_f32, gelu_deriv_f32, gelu_f32};
+    use std::sync::OnceLock;
+
+    #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+    pub(super) enum Isa {
+        Avx512,
+        Avx2,
+        Portable,
+    }
+
+    impl Isa {
+        pub(super) fn supported(self) -> bool {
+            match self {
+                Isa::Portable => true,
+                #[cfg(target_arch = "x86_64")]
+                Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+                #[cfg(target_arch = "x86_64")]
+                Isa::Avx2 => std::arch::is_x86_feature_detected!("avx2"),
+                #[cfg(not(target_arch = "x86_64"))]
+                _ => false,
+            }
+        }
+    }
+
+    pub(super) fn best() -> Isa {
+        static BEST: OnceLock<Isa> = OnceLock::new();
+        *BEST.get_or_init(|| {
+            [Isa::Avx512, Isa::Avx2]
+                .into_iter()
+                .find(|isa| isa.supported())
+                .unwrap_or(Isa::Portable)
+        })
+    }
+
+    // Collected from the iterator, not written into a zeroed buffer: no memset pass.
+    macro_rules! variants {
+        ($($($feature:literal)? => $fwd:ident, $bwd:ident, $both:ident;)*) => {$(
+            $(#[cfg_attr(target_arch = "x86_64", target_feature(enable = $feature))])?
+            unsafe fn $fwd(x: &[f32]) -> Vec<f32> {
+                x.iter().map(|&x| gelu_f32(x)).collect()
+            }
+            $(#[cfg_attr(target_arch = "x86_64", target_feature(enable = $feature))])?
+            unsafe fn $bwd(z: &[f32], g: &[f32]) -> Vec<f32> {
+                z.iter().zip(g).map(|(&z, &g)| g * gelu_deriv_f32(z)).collect()
+            }
+            $(#[cfg_attr(target_arch = "x86_64", target_feature(enable = $feature))])?
+            unsafe fn $both(x: &[f32]) -> (Vec<f32>, Vec<f32>) {
+                let (mut y, mut s) = (vec![0f32; x.len()], vec![0f32; x.len()]);
+                for ((y, s), &x) in y.iter_mut().zip(s.iter_mut()).zip(x) {
+                    (*y, *s) = gelu_and_slope_f32(x);
+                }
+                (y, s)
+            }
+        )*};
+    }
+    variants! {
+        "avx512f" => forward_avx512, backward_avx512, both_avx512;
+        "avx2" => forward_avx2, backward_avx2, both_avx2;
+        => forward_portable, backward_portable, both_portable;
+    }
+
+    /// gelu(x) elementwise with `isa` (which must be [`Isa::supported`]).
+    pub(super) fn forward(isa: Isa, x: &[f32]) -> Vec<f32> {
+        assert!(isa.supported());
+        // SAFETY: the instruction set was checked just above.
+        unsafe {
+            match isa {
+                Isa::Avx512 => forward_avx512(x),
+                Isa::Avx2 => forward_avx2(x),
+                Isa::Portable => forward_portable(x),
+            }
+        }
+    }
+
+    /// (gelu(x), gelu′(x)) elementwise with `isa` (which must be [`Isa::supported`]).
+    pub(super) fn with_slope(isa: Isa, x: &[f32]) -> (Vec<f32>, Vec<f32>) {
+        assert!(isa.supported());
+        // SAFETY: the instruction set was checked just above.
+        unsafe {
+            match isa {
+                Isa::Avx512 => both_avx512(x),
+                Isa::Avx2 => both_avx2(x),
+                Isa::Portable => both_portable(x),
+            }
+        }
+    }
+
+    /// g ⊙ gelu′(z) elementwise with `isa` (which must be [`Isa::supported`]).
+    pub(super) fn backward(isa: Isa, z: &[f32], g: &[f32]) -> Vec<f32> {
+        assert!(isa.supported() && z.len() == g.len());
+        // SAFETY: the instruction set was checked just above.
+        unsafe {
+            match isa {
+                Isa::Avx512 => backward_avx512(z, g),
+                Isa::Avx2 => backward_avx2(z, g),
+                Isa::Portable => backward_portable(z, g),
+            }
+        }
+    }
+}
 
 fn contiguous<'a, T>(data: &'a [T], layout: &Layout, op: &str) -> candle_core::Result<&'a [T]> {
     match layout.contiguous_offsets() {
@@ -90,12 +207,10 @@ impl CustomOp1 for GeluOp {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let out = match s {
-            CpuStorage::F32(v) => CpuStorage::F32(
-                contiguous(v, l, self.name())?
-                    .iter()
-                    .map(|&x| gelu_f32(x))
-                    .collect(),
-            ),
+            CpuStorage::F32(v) => CpuStorage::F32(gelu_loops::forward(
+                gelu_loops::best(),
+                contiguous(v, l, self.name())?,
+            )),
             CpuStorage::F64(v) => CpuStorage::F64(
                 contiguous(v, l, self.name())?
                     .iter()
@@ -141,13 +256,11 @@ impl CustomOp2 for GeluBackwardOp {
         }
         let name = self.name();
         let out = match (s1, s2) {
-            (CpuStorage::F32(z), CpuStorage::F32(g)) => CpuStorage::F32(
-                contiguous(z, l1, name)?
-                    .iter()
-                    .zip(contiguous(g, l2, name)?)
-                    .map(|(&z, &g)| g * gelu_deriv_f32(z))
-                    .collect(),
-            ),
+            (CpuStorage::F32(z), CpuStorage::F32(g)) => CpuStorage::F32(gelu_loops::backward(
+                gelu_loops::best(),
+                contiguous(z, l1, name)?,
+                contiguous(g, l2, name)?,
+            )),
             (CpuStorage::F64(z), CpuStorage::F64(g)) => CpuStorage::F64(
                 contiguous(z, l1, name)?
                     .iter()
@@ -205,13 +318,38 @@ pub fn gelu_backward(z: &Tensor, grad: &Tensor) -> Result<Tensor> {
     gelu_backward_raw(z, grad).ctx("gelu backward")
 }
 
+/// (gelu(z), gelu′(z)) from one tanh per element, for hand-written reverse passes that keep the
+/// slope rather than z: the same bits as [`gelu`], and as the factor [`gelu_backward`] multiplies
+/// the gradient by. The slope is never tracked; the activations are when z is (then by [`gelu`]).
+pub fn gelu_with_slope(z: &Tensor) -> Result<(Tensor, Tensor)> {
+    let fused = z.device().is_cpu() && z.dtype() == DType::F32 && !z.track_op();
+    if !fused {
+        let slope = gelu_backward(&z.detach(), &z.ones_like().ctx("gelu slope")?)?;
+        return Ok((gelu(z)?, slope));
+    }
+    let z = z.contiguous().ctx("gelu")?;
+    let (y, slope) = {
+        let (storage, layout) = z.storage_and_layout();
+        let candle_core::Storage::Cpu(CpuStorage::F32(v)) = &*storage else {
+            return Err(crate::error::invalid("gelu: an f32 CPU tensor expected"));
+        };
+        let x = contiguous(v, layout, "gelu").ctx("gelu")?;
+        gelu_loops::with_slope(gelu_loops::best(), x)
+    };
+    let as_tensor = |v: Vec<f32>| Tensor::from_vec(v, z.shape(), z.device()).ctx("gelu");
+    Ok((as_tensor(y)?, as_tensor(slope)?))
+}
+
 /// `grad ⊙ 1[z > 0]`: the backward of ReLU (0 at the kink).
 pub fn relu_backward(z: &Tensor, grad: &Tensor) -> Result<Tensor> {
-    let mask = z
-        .gt(0.0)
-        .and_then(|m| m.to_dtype(grad.dtype()))
-        .ctx("relu backward mask")?;
-    grad.mul(&mask).ctx("relu backward")
+    grad.mul(&relu_slope(z)?).ctx("relu backward")
+}
+
+/// `1[z > 0]` in z's dtype: ReLU's derivative (0 at the kink).
+pub fn relu_slope(z: &Tensor) -> Result<Tensor> {
+    z.gt(0.0)
+        .and_then(|m| m.to_dtype(z.dtype()))
+        .ctx("relu slope")
 }
 
 /// softplus(x) = log(1 + eˣ), computed as max(x, 0) + log(1 + e^(−|x|)) so it neither overflows
@@ -263,6 +401,83 @@ mod tests {
                 "ours {a}, candle {b}"
             );
         }
+    }
+
+    #[test]
+    fn every_instruction_set_gives_the_portable_gelu_bits() {
+        use gelu_loops::{backward, forward, Isa};
+        // Every lane position and remainder length, the clamp, signed zeros, NaN and infinities.
+        let mut x: Vec<f32> = (-4000..4000).map(|i| i as f32 * 3.7e-3).collect();
+        x.extend([
+            0.0,
+            -0.0,
+            9.0,
+            -9.0,
+            1e30,
+            -1e30,
+            f32::INFINITY,
+            f32::NAN,
+            1e-40,
+        ]);
+        let g: Vec<f32> = x.iter().map(|v| (v * 1.3).sin()).collect();
+        let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+        for len in [0, 1, 7, 8, 15, 17, 33, x.len()] {
+            let want_f = bits(&forward(Isa::Portable, &x[..len]));
+            let want_b = bits(&backward(Isa::Portable, &x[..len], &g[..len]));
+            for isa in [Isa::Avx2, Isa::Avx512]
+                .into_iter()
+                .filter(|i| i.supported())
+            {
+                assert_eq!(
+                    bits(&forward(isa, &x[..len])),
+                    want_f,
+                    "{isa:?} forward, {len}"
+                );
+                assert_eq!(
+                    bits(&backward(isa, &x[..len], &g[..len])),
+                    want_b,
+                    "{isa:?} backward, {len}"
+                );
+            }
+        }
+        assert!(Isa::Portable.supported());
+        // The one-pass pair is the forward and the derivative, bit for bit, on every ISA.
+        let ones = vec![1f32; x.len()];
+        for isa in [Isa::Portable, Isa::Avx2, Isa::Avx512]
+            .into_iter()
+            .filter(|i| i.supported())
+        {
+            let (y, s) = gelu_loops::with_slope(isa, &x);
+            assert_eq!(bits(&y), bits(&forward(Isa::Portable, &x)), "{isa:?} value");
+            assert_eq!(
+                bits(&s),
+                bits(&backward(Isa::Portable, &x, &ones)),
+                "{isa:?} slope"
+            );
+        }
+        // And through tensors, the fused f32 path and the f64 fallback.
+        let t = Tensor::from_vec(x.clone(), x.len(), &Device::Cpu).unwrap();
+        let (y, s) = gelu_with_slope(&t).unwrap();
+        let want_y: Vec<f32> = gelu(&t).unwrap().to_vec1().unwrap();
+        let want_s: Vec<f32> = gelu_backward(&t, &t.ones_like().unwrap())
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(bits(&y.to_vec1::<f32>().unwrap()), bits(&want_y));
+        assert_eq!(bits(&s.to_vec1::<f32>().unwrap()), bits(&want_s));
+        let (y64, s64) = gelu_with_slope(&xs64()).unwrap();
+        let ones64 = xs64().ones_like().unwrap();
+        assert_eq!(
+            y64.to_vec1::<f64>().unwrap(),
+            gelu(&xs64()).unwrap().to_vec1::<f64>().unwrap()
+        );
+        assert_eq!(
+            s64.to_vec1::<f64>().unwrap(),
+            gelu_backward(&xs64(), &ones64)
+                .unwrap()
+                .to_vec1::<f64>()
+                .unwrap()
+        );
     }
 
     #[test]

@@ -220,6 +220,8 @@ struct LearnerBenchReport {
     gflop_per_update: Option<f64>,
     gflop_per_s: Option<f64>,
     threads: String,
+    /// The f32 matrix-product kernel in use: avx512, avx2, portable or candle (`GYRO_GEMM`).
+    gemm: &'static str,
 }
 
 fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
@@ -292,16 +294,18 @@ fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
         gflop_per_update: gflop,
         gflop_per_s: gflop.map(|g| g * ups),
         threads: std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into()),
+        gemm: gyro_learner::gemm::kernel().map_or("candle", |k| k.name()),
     };
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
         println!(
-            "{} · hidden {} · critics {} · batch {}: {:.2} updates/s ({:.1} ms/update){}",
+            "{} · hidden {} · critics {} · batch {} · {} kernel: {:.2} updates/s ({:.1} ms/update){}",
             report.algo,
             report.hidden,
             report.critics.map_or("—".into(), |c| c.to_string()),
             report.batch,
+            report.gemm,
             report.updates_per_s,
             report.ms_per_update,
             match (report.gflop_per_update, report.gflop_per_s) {
