@@ -600,126 +600,79 @@ unsafe fn kernel_portable(kc: usize, a: Rows, b: Panel, mut tile: Tile) {
     }
 }
 
-/// 8×32 tiles: 16 zmm accumulators, two B loads and eight broadcasts of A per product.
-///
-/// # Safety
-/// AVX-512F; `a` and `b` address `kc` products of 8 rows and 32 columns; the tile lies inside C.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn kernel_avx512(kc: usize, a: Rows, b: Panel, mut tile: Tile) {
-    use std::arch::x86_64::*;
-    const NR: usize = 32;
-    const MR: usize = 8;
-    tile.check((MR, NR));
-    let mut c = [[_mm512_setzero_ps(); 2]; MR];
-    for kk in 0..kc {
-        // SAFETY: the caller's contract.
-        unsafe {
-            let bk = b.ptr.add(kk * b.step);
-            let b0 = _mm512_loadu_ps(bk);
-            let b1 = _mm512_loadu_ps(bk.add(16));
-            for (r, cr) in c.iter_mut().enumerate() {
-                let ar = _mm512_set1_ps(*a.ptrs[r].add(kk * a.step));
-                cr[0] = _mm512_fmadd_ps(ar, b0, cr[0]);
-                cr[1] = _mm512_fmadd_ps(ar, b1, cr[1]);
+/// A register-blocked kernel for one instruction set: MR × 2·LANES tiles in 2·MR vector
+/// accumulators, two loads of B and MR broadcasts of A per product, each lane summing in
+/// [`kernel_portable`]'s order. Full tiles finish in vector registers, edge tiles through
+/// [`Tile::finish_row`].
+macro_rules! simd_kernel {
+    ($name:ident, $feature:literal, mr: $mr:literal, lanes: $lanes:literal,
+     $zero:ident, $load:ident, $store:ident, $splat:ident, $fmadd:ident, $add:ident) => {
+        /// # Safety
+        #[doc = concat!("The CPU has ", $feature, "; `a` and `b` address `kc` products of the")]
+        /// tile's rows and columns; the tile lies inside C.
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $feature)]
+        unsafe fn $name(kc: usize, a: Rows, b: Panel, mut tile: Tile) {
+            use std::arch::x86_64::*;
+            const MR: usize = $mr;
+            const LANES: usize = $lanes;
+            const NR: usize = 2 * LANES;
+            tile.check((MR, NR));
+            let mut c = [[$zero(); 2]; MR];
+            for kk in 0..kc {
+                // SAFETY: the caller's contract.
+                unsafe {
+                    let bk = b.ptr.add(kk * b.step);
+                    let b0 = $load(bk);
+                    let b1 = $load(bk.add(LANES));
+                    for (r, cr) in c.iter_mut().enumerate() {
+                        let ar = $splat(*a.ptrs[r].add(kk * a.step));
+                        cr[0] = $fmadd(ar, b0, cr[0]);
+                        cr[1] = $fmadd(ar, b1, cr[1]);
+                    }
+                }
+            }
+            if tile.rows == MR && tile.cols == NR {
+                let out = tile.c;
+                let bias = tile.bias.map(|v| v.as_ptr());
+                for (r, cr) in c.iter().enumerate() {
+                    // SAFETY: a full tile: row r's NR columns are inside C (the caller's
+                    // contract), the bias holds NR floats.
+                    unsafe {
+                        let p = out.add(r * tile.ldc);
+                        let (mut y0, mut y1) = (cr[0], cr[1]);
+                        if tile.accumulate {
+                            y0 = $add(y0, $load(p));
+                            y1 = $add(y1, $load(p.add(LANES)));
+                        }
+                        if let Some(bias) = bias {
+                            y0 = $add(y0, $load(bias));
+                            y1 = $add(y1, $load(bias.add(LANES)));
+                        }
+                        $store(p, y0);
+                        $store(p.add(LANES), y1);
+                    }
+                }
+                return;
+            }
+            let mut spill = [0f32; NR];
+            for (r, cr) in c.iter().enumerate().take(tile.rows) {
+                // SAFETY: `spill` holds NR floats; r < rows, inside C (the caller's contract).
+                unsafe {
+                    $store(spill.as_mut_ptr(), cr[0]);
+                    $store(spill.as_mut_ptr().add(LANES), cr[1]);
+                    tile.finish_row(r, &spill);
+                }
             }
         }
-    }
-    if tile.rows == MR && tile.cols == NR {
-        let out = tile.c;
-        let bias = tile.bias.map(|v| v.as_ptr());
-        for (r, cr) in c.iter().enumerate() {
-            // SAFETY: a full tile: row r's 32 columns are inside C (the caller's contract), the bias
-            // holds 32 floats.
-            unsafe {
-                let p = out.add(r * tile.ldc);
-                let (mut y0, mut y1) = (cr[0], cr[1]);
-                if tile.accumulate {
-                    y0 = _mm512_add_ps(y0, _mm512_loadu_ps(p));
-                    y1 = _mm512_add_ps(y1, _mm512_loadu_ps(p.add(16)));
-                }
-                if let Some(bias) = bias {
-                    y0 = _mm512_add_ps(y0, _mm512_loadu_ps(bias));
-                    y1 = _mm512_add_ps(y1, _mm512_loadu_ps(bias.add(16)));
-                }
-                _mm512_storeu_ps(p, y0);
-                _mm512_storeu_ps(p.add(16), y1);
-            }
-        }
-        return;
-    }
-    let mut spill = [0f32; NR];
-    for (r, cr) in c.iter().enumerate().take(tile.rows) {
-        // SAFETY: `spill` holds 32 floats.
-        unsafe {
-            _mm512_storeu_ps(spill.as_mut_ptr(), cr[0]);
-            _mm512_storeu_ps(spill.as_mut_ptr().add(16), cr[1]);
-        }
-        // SAFETY: r < rows, inside C (the caller's contract).
-        unsafe { tile.finish_row(r, &spill) };
-    }
+    };
 }
-
-/// 6×16 tiles: 12 ymm accumulators, two B loads and six broadcasts of A per product.
-///
-/// # Safety
-/// AVX2 and FMA; `a` and `b` address `kc` products of 6 rows and 16 columns; the tile lies
-/// inside C.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn kernel_avx2(kc: usize, a: Rows, b: Panel, mut tile: Tile) {
-    use std::arch::x86_64::*;
-    const NR: usize = 16;
-    const MR: usize = 6;
-    tile.check((MR, NR));
-    let mut c = [[_mm256_setzero_ps(); 2]; MR];
-    for kk in 0..kc {
-        // SAFETY: the caller's contract.
-        unsafe {
-            let bk = b.ptr.add(kk * b.step);
-            let b0 = _mm256_loadu_ps(bk);
-            let b1 = _mm256_loadu_ps(bk.add(8));
-            for (r, cr) in c.iter_mut().enumerate() {
-                let ar = _mm256_broadcast_ss(&*a.ptrs[r].add(kk * a.step));
-                cr[0] = _mm256_fmadd_ps(ar, b0, cr[0]);
-                cr[1] = _mm256_fmadd_ps(ar, b1, cr[1]);
-            }
-        }
-    }
-    if tile.rows == MR && tile.cols == NR {
-        let out = tile.c;
-        let bias = tile.bias.map(|v| v.as_ptr());
-        for (r, cr) in c.iter().enumerate() {
-            // SAFETY: a full tile: row r's 16 columns are inside C (the caller's contract), the bias
-            // holds 16 floats.
-            unsafe {
-                let p = out.add(r * tile.ldc);
-                let (mut y0, mut y1) = (cr[0], cr[1]);
-                if tile.accumulate {
-                    y0 = _mm256_add_ps(y0, _mm256_loadu_ps(p));
-                    y1 = _mm256_add_ps(y1, _mm256_loadu_ps(p.add(8)));
-                }
-                if let Some(bias) = bias {
-                    y0 = _mm256_add_ps(y0, _mm256_loadu_ps(bias));
-                    y1 = _mm256_add_ps(y1, _mm256_loadu_ps(bias.add(8)));
-                }
-                _mm256_storeu_ps(p, y0);
-                _mm256_storeu_ps(p.add(8), y1);
-            }
-        }
-        return;
-    }
-    let mut spill = [0f32; NR];
-    for (r, cr) in c.iter().enumerate().take(tile.rows) {
-        // SAFETY: `spill` holds 16 floats.
-        unsafe {
-            _mm256_storeu_ps(spill.as_mut_ptr(), cr[0]);
-            _mm256_storeu_ps(spill.as_mut_ptr().add(8), cr[1]);
-        }
-        // SAFETY: r < rows, inside C (the caller's contract).
-        unsafe { tile.finish_row(r, &spill) };
-    }
-}
+simd_kernel!(kernel_avx512, "avx512f", mr: 8, lanes: 16,
+    _mm512_setzero_ps, _mm512_loadu_ps, _mm512_storeu_ps, _mm512_set1_ps, _mm512_fmadd_ps,
+    _mm512_add_ps);
+simd_kernel!(kernel_avx2, "avx2,fma", mr: 6, lanes: 8,
+    _mm256_setzero_ps, _mm256_loadu_ps, _mm256_storeu_ps, _mm256_set1_ps, _mm256_fmadd_ps,
+    _mm256_add_ps);
 
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn kernel_avx512(_: usize, _: Rows, _: Panel, _: Tile) {
