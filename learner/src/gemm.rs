@@ -103,11 +103,6 @@ pub fn kernel() -> Option<Kernel> {
     })
 }
 
-/// Whether [`matmul`] uses one of this module's kernels (rather than candle's matmul).
-pub fn kernel_available() -> bool {
-    kernel().is_some()
-}
-
 /// Whether `kernel` takes an `a · b` of these operands.
 fn applies(kernel: Option<Kernel>, a: &Tensor, b: &Tensor) -> Option<Kernel> {
     let k = kernel?;
@@ -154,21 +149,14 @@ pub fn linear_with(
         && bias.device().is_cpu()
         && match x.rank() {
             2 => bias.dims() == [n],
-            _ => bias.dims() == [batch_count(x), 1, n],
+            3 => bias.dims() == [x.dims()[0], 1, n],
+            _ => false,
         };
     match applies(kernel, x, w) {
         Some(k) if bias_fits => x
             .apply_op3(w, bias, MatMul(k))
             .or_else(|_| matmul_with(kernel, x, w)?.broadcast_add(bias)),
         _ => matmul_with(kernel, x, w)?.broadcast_add(bias),
-    }
-}
-
-fn batch_count(x: &Tensor) -> usize {
-    if x.rank() == 3 {
-        x.dims()[0]
-    } else {
-        1
     }
 }
 
