@@ -79,6 +79,22 @@ impl Batch {
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+
+    /// Rows `start..start + len` (views of the same storage).
+    pub fn rows(&self, start: usize, len: usize) -> Result<Batch> {
+        let rows = |t: &Tensor, what: &str| {
+            t.narrow(0, start, len)
+                .with_ctx(|| format!("batch {what} rows {start}..{}", start + len))
+        };
+        Ok(Batch {
+            observations: rows(&self.observations, "observations")?,
+            actions: rows(&self.actions, "actions")?,
+            rewards: rows(&self.rewards, "rewards")?,
+            next_observations: rows(&self.next_observations, "next observations")?,
+            terminals: rows(&self.terminals, "terminals")?,
+            truncations: rows(&self.truncations, "truncations")?,
+        })
+    }
 }
 
 /// A ring buffer of transitions.

@@ -10,7 +10,7 @@ use candle_core::{DType, Device, Tensor};
 use serde_json::Value;
 
 use crate::algo::{Metric, Noise};
-use crate::error::{ensure, invalid, Context, Result};
+use crate::error::{ensure, Context, Result};
 use crate::export::ExportedPolicy;
 use crate::flow::{bc_loss, bc_loss_sampled, clip_action, sample_actions, FlowPolicy};
 use crate::nn::Mlp;
@@ -41,7 +41,7 @@ pub struct AmScales {
 /// given s [B, obs] and clipped actions [B, d], returns the gradient [B, d].
 pub type FixedCritic<'a> = &'a (dyn Fn(&Tensor, &Tensor) -> Result<Tensor> + Sync);
 
-/// The random numbers of one update, drawn before its halves run concurrently.
+/// The random numbers of one update, drawn before its parts run concurrently.
 pub(crate) struct UpdateDraws {
     /// x₀ and t of L_BC's interpolant.
     bc_x0: Tensor,
@@ -49,6 +49,70 @@ pub(crate) struct UpdateDraws {
     /// X_0 and the noise of the controlled rollout.
     x0: Tensor,
     noise: Tensor,
+}
+
+impl UpdateDraws {
+    /// The draws of batch rows `start..start + len` (the noise is [K−1, B, d]).
+    fn rows(&self, start: usize, len: usize) -> Result<UpdateDraws> {
+        Ok(UpdateDraws {
+            bc_x0: self.bc_x0.narrow(0, start, len).ctx("bc x₀ rows")?,
+            bc_t: self.bc_t.narrow(0, start, len).ctx("bc t rows")?,
+            x0: self.x0.narrow(0, start, len).ctx("x₀ rows")?,
+            noise: self.noise.narrow(1, start, len).ctx("noise rows")?,
+        })
+    }
+}
+
+/// Rows below which an update is not split into two lanes: at 64×2 a 32-row half still gains
+/// from the second core, smaller ones lose it to the thread hand-off.
+const MIN_LANE_ROWS: usize = 32;
+
+/// The row ranges (start, len) of an update's lanes: two halves of the batch from 2·32 rows on,
+/// the whole batch below. It depends on the batch size alone (not on the machine's threads), so a
+/// seed gives the same numbers everywhere.
+fn lanes(rows: usize) -> Vec<(usize, usize)> {
+    if rows >= 2 * MIN_LANE_ROWS {
+        let first = rows.div_ceil(2);
+        vec![(0, first), (first, rows - first)]
+    } else {
+        vec![(0, rows)]
+    }
+}
+
+/// Everything one lane of an update computes on its rows: the gradients of its losses (means over
+/// its rows) and their values.
+struct Lane {
+    grads: GradStore,
+    /// (L_Q, mean Q(s, a)); `None` with a fixed critic.
+    critic: Option<(f64, f64)>,
+    policy: PolicyHalf,
+}
+
+/// Σ_l w_l·g_l for every parameter of `stores`, w_l = (rows of lane l) / (rows of the batch):
+/// the lanes' means become the batch's mean.
+fn merge_lanes(lanes: &[(usize, Lane)], stores: &[&ParamStore]) -> Result<GradStore> {
+    let total: usize = lanes.iter().map(|(rows, _)| rows).sum();
+    let mut merged = GradStore::default();
+    for store in stores {
+        for (name, var) in store.iter() {
+            let ctx = || format!("merging the lanes' gradients of {name}");
+            let mut sum: Option<Tensor> = None;
+            for (rows, lane) in lanes {
+                let Some(g) = lane.grads.get(var.as_tensor()) else {
+                    continue;
+                };
+                let g = g.affine(*rows as f64 / total as f64, 0.0).with_ctx(ctx)?;
+                sum = Some(match sum {
+                    None => g,
+                    Some(s) => (s + g).with_ctx(ctx)?,
+                });
+            }
+            if let Some(g) = sum {
+                merged.insert(var.as_tensor(), g.detach());
+            }
+        }
+    }
+    Ok(merged)
 }
 
 /// What the policy half of an update hands back: gradients of v_ψ (L_BC) and v_θ (L_AM) and
@@ -314,6 +378,57 @@ impl AmCore {
         Ok((loss, q_mean, grads))
     }
 
+    /// One lane of an update on the rows of `batch`: the critic's TD step (skipped without
+    /// `target_x0`, the fixed-critic case) and the policy's steps 2–5. With `overlap` they run
+    /// concurrently, and the reference pass beside the adjoint (how one lane uses the second
+    /// core); otherwise one after the other (two lanes use both cores).
+    fn lane(
+        &self,
+        batch: &Batch,
+        target_x0: Option<&Tensor>,
+        draws: &UpdateDraws,
+        scales: AmScales,
+        fixed: Option<FixedCritic<'_>>,
+        overlap: bool,
+    ) -> Result<Lane> {
+        let critic_half = || -> Result<Option<(GradStore, f64, f64)>> {
+            let Some(x0) = target_x0 else {
+                return Ok(None);
+            };
+            let (value, q_mean, grads) = self.critic_loss(batch, x0)?;
+            Ok(Some((grads, value, q_mean)))
+        };
+        let (critic, policy) = if overlap {
+            let (policy, critic) = fork(
+                "the critic half of the update",
+                || self.policy_half(batch, draws, scales, fixed, true),
+                critic_half,
+            );
+            (critic, policy)
+        } else {
+            (
+                critic_half(),
+                self.policy_half(batch, draws, scales, fixed, false),
+            )
+        };
+        let (critic, mut policy) = (critic?, policy?);
+        let critic = match critic {
+            Some((g, value, q_mean)) => {
+                policy
+                    .grads
+                    .extend(g)
+                    .ctx("merging the critic's gradients")?;
+                Some((value, q_mean))
+            }
+            None => None,
+        };
+        Ok(Lane {
+            grads: std::mem::take(&mut policy.grads),
+            critic,
+            policy,
+        })
+    }
+
     /// Steps 2–5 of an update (BC loss and its gradient, rollout, lean adjoint, adjoint matching
     /// with v_θ's gradient), independent of the critic's step 1.
     fn policy_half(
@@ -322,6 +437,7 @@ impl AmCore {
         draws: &UpdateDraws,
         scales: AmScales,
         fixed: Option<FixedCritic<'_>>,
+        overlap: bool,
     ) -> Result<PolicyHalf> {
         let c = &self.config;
         let s = self.tensor(&batch.observations)?;
@@ -357,14 +473,18 @@ impl AmCore {
                 .ctx("|ã_K|")?,
         )?;
         // the adjoint and v_0 at the rollout states are independent: overlap them
-        let (adjoints, vb) = std::thread::scope(|scope| {
-            let vb = scope.spawn(|| reference_velocities(&v0_d, &s, &roll.xs));
-            let adjoints = lean_adjoint(&v0_d, &s, &roll.xs, &a_k);
-            let vb = vb
-                .join()
-                .unwrap_or_else(|_| Err(invalid("the reference pass panicked")));
-            (adjoints, vb)
-        });
+        let (adjoints, vb) = if overlap {
+            fork(
+                "the reference pass",
+                || lean_adjoint(&v0_d, &s, &roll.xs, &a_k),
+                || reference_velocities(&v0_d, &s, &roll.xs),
+            )
+        } else {
+            (
+                lean_adjoint(&v0_d, &s, &roll.xs, &a_k),
+                reference_velocities(&v0_d, &s, &roll.xs),
+            )
+        };
         let (adjoints, vb) = (adjoints?, vb?);
         // 5. adjoint matching on v_θ, gradient by hand through the rollout's own passes
         let am = adjoint_matching_grads(
@@ -425,10 +545,15 @@ impl AmCore {
     /// One update (spec §2 steps 1–6, with the scaling of `scales`). With `fixed` the critic is
     /// not learned: ã_K comes from the given ∇_a Q, and the critic and Q̄ are left alone.
     ///
-    /// The critic's TD step (1) and the policy's steps (2–5) touch disjoint parameters and read
-    /// only parameters from before the update, so they run concurrently on the rayon pool; every
-    /// random number is drawn first, in a fixed order, so the result does not depend on the
-    /// scheduling (or on the number of threads).
+    /// Every loss is a mean over rows and reads only parameters from before the update, so a
+    /// batch of 64 rows or more is split into two lanes of rows that run on both cores
+    /// ([`fork`]), each computing all of steps 1–5 on its rows; their gradients and telemetry are
+    /// merged with the rows' weights. Halves of a batch cost half as much at the gyroscope's
+    /// sizes, which a split between the critic's step and the policy's (unequal, and the
+    /// policy's a chain of K sequential passes) could not use. Smaller batches run in one lane,
+    /// the critic's step beside the policy's. Every random number is drawn first, in a fixed
+    /// order, and the split depends on the batch size alone, so a seed gives the same numbers on
+    /// every machine and with any number of threads.
     pub fn update(
         &mut self,
         batch: &Batch,
@@ -456,30 +581,72 @@ impl AmCore {
             )?,
         };
         let this = &*self;
-        let critic_half = || -> Result<Option<(GradStore, f64, f64)>> {
-            let Some(x0) = &target_x0 else {
-                return Ok(None);
+        let lanes = lanes(b);
+        let lanes: Vec<(usize, Lane)> = if let [(_, rows)] = lanes[..] {
+            vec![(
+                rows,
+                this.lane(batch, target_x0.as_ref(), &draws, scales, fixed, true)?,
+            )]
+        } else {
+            let parts = lanes
+                .iter()
+                .map(|&(start, rows)| {
+                    let x0 = match &target_x0 {
+                        Some(x0) => Some(x0.narrow(0, start, rows).ctx("target x₀ rows")?),
+                        None => None,
+                    };
+                    Ok((batch.rows(start, rows)?, x0, draws.rows(start, rows)?))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            let [first, second] = &parts[..] else {
+                unreachable!("lanes() gives one or two lanes")
             };
-            let (value, q_mean, grads) = this.critic_loss(batch, x0)?;
-            Ok(Some((grads, value, q_mean)))
+            let (first, second) = fork(
+                "the second lane of the update",
+                || this.lane(&first.0, first.1.as_ref(), &first.2, scales, fixed, false),
+                || {
+                    this.lane(
+                        &second.0,
+                        second.1.as_ref(),
+                        &second.2,
+                        scales,
+                        fixed,
+                        false,
+                    )
+                },
+            );
+            let results = [first, second];
+            lanes
+                .iter()
+                .zip(results)
+                .map(|(&(_, rows), lane)| Ok((rows, lane?)))
+                .collect::<Result<Vec<_>>>()?
         };
-        let (critic, policy) = std::thread::scope(|scope| {
-            let critic = scope.spawn(critic_half);
-            let policy = this.policy_half(batch, &draws, scales, fixed);
-            let critic = critic
-                .join()
-                .unwrap_or_else(|_| Err(invalid("the critic half of the update panicked")));
-            (critic, policy)
-        });
-        let (critic, policy) = (critic?, policy?);
+        let total = b as f64;
+        let mean = |f: &dyn Fn(&Lane) -> f64| {
+            lanes
+                .iter()
+                .map(|(rows, lane)| *rows as f64 / total * f(lane))
+                .sum::<f64>()
+        };
+        let (critic_value, q_mean) = match fixed {
+            None => (
+                mean(&|l| l.critic.map_or(0.0, |c| c.0)),
+                mean(&|l| l.critic.map_or(0.0, |c| c.1)),
+            ),
+            Some(_) => (0.0, 0.0),
+        };
+        let (bc_value, am_loss) = (mean(&|l| l.policy.bc_value), mean(&|l| l.policy.am_loss));
+        let (kl, adjoint_norm) = (mean(&|l| l.policy.kl), mean(&|l| l.policy.adjoint_norm));
         // 6. three Adam steps, Polyak
-        let mut grads = policy.grads;
-        let (critic_value, q_mean) = match critic {
-            Some((g, v, q)) => {
-                grads.extend(g).ctx("merging the critic's gradients")?;
-                (v, q)
+        let grads = if lanes.len() == 1 {
+            lanes.into_iter().next().expect("one lane").1.grads
+        } else {
+            let mut stores = vec![&self.bc_store, &self.policy_store];
+            if fixed.is_none() {
+                stores.push(&self.critic_store);
             }
-            None => (0.0, 0.0),
+            merge_lanes(&lanes, &stores)?
         };
         let skipped = self.step(grads, fixed.is_none())?;
         if fixed.is_none() {
@@ -489,17 +656,14 @@ impl AmCore {
         self.updates += 1;
         let metrics = vec![
             ("train/critic_loss".to_string(), critic_value),
-            ("train/bc_loss".to_string(), policy.bc_value),
-            ("train/am_loss".to_string(), policy.am_loss),
+            ("train/bc_loss".to_string(), bc_value),
+            ("train/am_loss".to_string(), am_loss),
             ("train/q_mean".to_string(), q_mean),
-            ("train/adjoint_norm".to_string(), policy.adjoint_norm),
-            ("train/path_kl".to_string(), policy.kl),
+            ("train/adjoint_norm".to_string(), adjoint_norm),
+            ("train/path_kl".to_string(), kl),
             ("train/nonfinite_grads".to_string(), skipped as f64),
         ];
-        Ok(AmUpdate {
-            metrics,
-            kl: policy.kl,
-        })
+        Ok(AmUpdate { metrics, kl })
     }
 
     /// Writes every store and optimizer state, and `state` (the caller's scalars) with the

@@ -588,23 +588,118 @@ fn hand_written_adjoint_matching_gradient_equals_autograd() {
     }
 }
 
+/// Two lanes of rows, merged with their row weights, give the whole batch's gradients and
+/// telemetry (up to f32 rounding: the sums run in another order), with uneven halves.
+#[test]
+fn two_lanes_give_the_whole_batchs_gradients_and_telemetry() {
+    let mut rng = seeded(5);
+    let config = AmConfig {
+        hidden: vec![32, 32],
+        critic_hidden: vec![32, 32],
+        ..AmConfig::default()
+    };
+    let core = AmCore::new(&config, &mut rng).unwrap();
+    let rows = 71;
+    assert_eq!(lanes(rows), vec![(0, 36), (36, 35)]);
+    assert_eq!(
+        lanes(2 * MIN_LANE_ROWS - 1),
+        vec![(0, 2 * MIN_LANE_ROWS - 1)]
+    );
+    let batch = random_batch(&mut rng, rows).unwrap();
+    let (d, dev) = (2, Device::Cpu);
+    let x0 = normal(&mut rng, (rows, d), DType::F32, &dev).unwrap();
+    let draws = UpdateDraws {
+        bc_x0: normal(&mut rng, (rows, d), DType::F32, &dev).unwrap(),
+        bc_t: uniform(&mut rng, 0.0, 1.0, (rows, 1), DType::F32, &dev).unwrap(),
+        x0: normal(&mut rng, (rows, d), DType::F32, &dev).unwrap(),
+        noise: normal(&mut rng, (9, rows, d), DType::F32, &dev).unwrap(),
+    };
+    let scales = AmScales {
+        adjoint: 1.0,
+        sigma: 0.7,
+        kl_penalty: 0.3,
+    };
+    let whole = core
+        .lane(&batch, Some(&x0), &draws, scales, None, true)
+        .unwrap();
+    let split: Vec<(usize, Lane)> = lanes(rows)
+        .into_iter()
+        .map(|(start, n)| {
+            let lane = core
+                .lane(
+                    &batch.rows(start, n).unwrap(),
+                    Some(&x0.narrow(0, start, n).unwrap()),
+                    &draws.rows(start, n).unwrap(),
+                    scales,
+                    None,
+                    false,
+                )
+                .unwrap();
+            (n, lane)
+        })
+        .collect();
+    let stores = [&core.critic_store, &core.bc_store, &core.policy_store];
+    let merged = merge_lanes(&split, &stores).unwrap();
+    for store in stores {
+        for (name, var) in store.iter() {
+            let want = vec_f64(whole.grads.get(var.as_tensor()).unwrap());
+            let got = vec_f64(merged.get(var.as_tensor()).unwrap());
+            let size = want.iter().fold(0f64, |m, g| m.max(g.abs()));
+            assert!(size > 1e-6, "{name}: gradient is zero");
+            let scaled = |v: &[f64]| v.iter().map(|g| g / size).collect::<Vec<_>>();
+            close(&scaled(&got), &scaled(&want), 1e-4, name);
+        }
+    }
+    let mean = |f: &dyn Fn(&Lane) -> f64| {
+        split
+            .iter()
+            .map(|(n, lane)| *n as f64 / rows as f64 * f(lane))
+            .sum::<f64>()
+    };
+    let telemetry = |l: &Lane| {
+        let (q, p) = (l.critic.unwrap(), &l.policy);
+        [q.0, q.1, p.bc_value, p.am_loss, p.kl, p.adjoint_norm]
+    };
+    let want = telemetry(&whole);
+    let got: Vec<f64> = (0..want.len())
+        .map(|i| mean(&|l: &Lane| telemetry(l)[i]))
+        .collect();
+    close(
+        &got,
+        &want,
+        1e-5,
+        "telemetry (L_Q, mean Q, L_BC, L_AM, D̂, |ã_K|)",
+    );
+}
+
 /// Where an update's time goes, phase by phase, at the default 256×3 / E = 2 / B = 256 / K = 10
-/// (run with `RAYON_NUM_THREADS=1 cargo test --release -p gyro-learner phase_profile --
-/// --ignored --nocapture`; with more threads the two halves overlap inside `update`).
+/// or at `GYRO_PROFILE_HIDDEN` (e.g. `64x2`, every network) and `GYRO_PROFILE_BATCH` (run with `RAYON_NUM_THREADS=1 cargo
+/// test --release -p gyro-learner phase_profile -- --ignored --nocapture`; the halves overlap
+/// inside `update`, so its line is less than their sum).
 #[test]
 #[ignore]
 fn phase_profile() {
     use std::time::Instant;
     let mut rng = seeded(3);
-    let config = AmConfig::default();
+    let mut config = AmConfig::default();
+    if let Ok(hidden) = std::env::var("GYRO_PROFILE_HIDDEN") {
+        let widths: Vec<usize> = hidden.split('x').map(|w| w.parse().unwrap()).collect();
+        let widths = match widths[..] {
+            [width, depth] => vec![width; depth],
+            _ => panic!("GYRO_PROFILE_HIDDEN is WIDTHxDEPTH, got {hidden}"),
+        };
+        config.hidden = widths.clone();
+        config.critic_hidden = widths;
+    }
     let mut core = AmCore::new(&config, &mut rng).unwrap();
-    let batch = random_batch(&mut rng, 256).unwrap();
+    let rows = std::env::var("GYRO_PROFILE_BATCH").map_or(256, |b| b.parse().unwrap());
+    let batch = random_batch(&mut rng, rows).unwrap();
     let scales = AmScales {
         adjoint: 1.0,
         sigma: 1.0,
         kl_penalty: 0.0,
     };
-    let reps = 10;
+    let reps = 40;
     let mut totals: Vec<(&'static str, f64)> = Vec::new();
     fn add(totals: &mut Vec<(&'static str, f64)>, name: &'static str, t: Instant) {
         let ms = t.elapsed().as_secs_f64() * 1e3;
@@ -614,7 +709,7 @@ fn phase_profile() {
         }
     }
     for rep in 0..reps + 2 {
-        let (b, d) = (256, 2);
+        let (b, d) = (rows, 2);
         let dev = Device::Cpu;
         let x0c = normal(&mut rng, (b, d), DType::F32, &dev).unwrap();
         let draws = UpdateDraws {
@@ -644,7 +739,9 @@ fn phase_profile() {
         adjoint_matching_grads(&theta_d, &vb, &s, &roll, &adjoints, 1.0, 0.0).unwrap();
         add(&mut totals, "policy: adjoint matching + hand backward", t);
         let t = Instant::now();
-        let mut half = core.policy_half(&batch, &draws, scales, None).unwrap();
+        let mut half = core
+            .policy_half(&batch, &draws, scales, None, true)
+            .unwrap();
         add(&mut totals, "policy half (all of the above + BC)", t);
         let t = Instant::now();
         half.grads.extend(gc).unwrap();
@@ -652,9 +749,16 @@ fn phase_profile() {
         polyak_update(&core.critic_target_store, &core.critic_store, 0.005).unwrap();
         polyak_update(&core.v0_store, &core.bc_store, 0.005).unwrap();
         add(&mut totals, "clip + Adam (3 groups) + Polyak", t);
+        let half = batch.rows(0, rows / 2).unwrap();
+        let half_draws = draws.rows(0, rows / 2).unwrap();
+        let half_x0 = x0c.narrow(0, 0, rows / 2).unwrap();
+        let t = Instant::now();
+        core.lane(&half, Some(&half_x0), &half_draws, scales, None, false)
+            .unwrap();
+        add(&mut totals, "one lane of half the rows, alone", t);
         let t = Instant::now();
         core.update(&batch, &mut rng, scales, None).unwrap();
-        add(&mut totals, "whole update (halves concurrent)", t);
+        add(&mut totals, "whole update (lanes concurrent)", t);
         if rep < 2 {
             totals.clear();
         }

@@ -5,6 +5,7 @@
 //! |---|---|
 //! | [`config`] | `key=value` settings: parsers, reflection over flat serde configs, JSON round trip |
 //! | [`flops`] | FLOP estimates of one update (spec §8's row-forward count) |
+//! | [`fork`] | two-way fork–join of an update's independent parts on a persistent helper thread |
 //! | [`tensors`] | batch tensors, TD target, observations in / actions out, one clipped Adam step |
 //! | [`checkpoint`] | the checkpoint `state.json` (algorithm, configuration, counters), exact f64s |
 //! | [`deterministic`] | TD3's configuration and the deterministic-actor core TD3 and TD3+BC compose |
@@ -19,6 +20,7 @@ pub mod config;
 pub mod deterministic;
 pub mod ensemble;
 pub mod flops;
+pub mod fork;
 pub mod soft;
 pub mod tanh_gaussian;
 pub mod tensors;
@@ -31,6 +33,7 @@ pub use config::*;
 pub use deterministic::*;
 pub use ensemble::*;
 pub use flops::*;
+pub use fork::*;
 pub use soft::*;
 pub use tanh_gaussian::*;
 pub use tensors::*;
