@@ -111,7 +111,8 @@ fn applies(kernel: Option<Kernel>, a: &Tensor, b: &Tensor) -> Option<Kernel> {
         && a.device().is_cpu()
         && b.device().is_cpu()
         && matches!((a.rank(), b.rank()), (2, 2) | (3, 3))
-        && b.dims().last().is_some_and(|&n| n >= MIN_COLUMNS);
+        // one row (column sums) streams B's rows at any width
+        && (b.dims().last().is_some_and(|&n| n >= MIN_COLUMNS) || a.dims()[a.rank() - 2] == 1);
     ok.then_some(k)
 }
 
@@ -157,6 +158,25 @@ pub fn linear_with(
             .apply_op3(w, bias, MatMul(k))
             .or_else(|_| matmul_with(kernel, x, w)?.broadcast_add(bias)),
         _ => matmul_with(kernel, x, w)?.broadcast_add(bias),
+    }
+}
+
+/// Σ over rows of a `[rows, n]` matrix as `[n]` (of `[E, rows, n]` as `[E, 1, n]`, an
+/// ensemble's bias layout): a ones row times the matrix, which the kernels take in one pass over
+/// contiguous rows (candle's reduction over the row axis is several times slower at these shapes).
+/// The bias gradient of [`linear`] and of the hand-written backward passes.
+pub fn column_sums(g: &Tensor) -> candle_core::Result<Tensor> {
+    column_sums_with(kernel(), g)
+}
+
+fn column_sums_with(kernel: Option<Kernel>, g: &Tensor) -> candle_core::Result<Tensor> {
+    match *g.dims() {
+        [rows, _] => Tensor::ones((1, rows), g.dtype(), g.device())
+            .and_then(|o| matmul_with(kernel, &o, g))
+            .and_then(|s| s.squeeze(0)),
+        [e, rows, _] => Tensor::ones((e, 1, rows), g.dtype(), g.device())
+            .and_then(|o| matmul_with(kernel, &o, g)),
+        _ => candle_core::bail!("column sums of a tensor of shape {:?}", g.dims()),
     }
 }
 
@@ -314,7 +334,7 @@ impl CustomOp3 for MatMul {
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let gx = matmul(grad, &last_two(w)?)?;
         let gw = matmul(&last_two(x)?, grad)?;
-        let gb = grad.sum_keepdim(grad.rank() - 2)?.reshape(bias.shape())?;
+        let gb = column_sums_with(Some(self.0), grad)?.reshape(bias.shape())?;
         Ok((Some(gx), Some(gw), Some(gb)))
     }
 }

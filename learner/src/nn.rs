@@ -494,23 +494,9 @@ pub struct LayerGrads {
     pub ln: Option<(Tensor, Tensor)>,
 }
 
-/// Σ over rows of a `[rows, n]` matrix as `[n]` (or of `[E, rows, n]` as `[E, 1, n]`, the
-/// ensemble's bias layout), by a ones-row matmul (candle's row reduction is slow on two cores at
-/// these shapes).
+/// Σ over rows (the bias gradient; [`gemm::column_sums`]).
 fn column_sums(g: &Tensor) -> Result<Tensor> {
-    match *g.dims() {
-        [rows, _] => Tensor::ones((1, rows), g.dtype(), g.device())
-            .and_then(|o| gemm::matmul(&o, g))
-            .and_then(|s| s.squeeze(0)),
-        [e, rows, _] => {
-            Tensor::ones((e, 1, rows), g.dtype(), g.device()).and_then(|o| gemm::matmul(&o, g))
-        }
-        _ => Err(candle_core::Error::Msg(format!(
-            "column sums of a tensor of shape {:?}",
-            g.dims()
-        ))),
-    }
-    .ctx("column sums")
+    gemm::column_sums(g).ctx("column sums")
 }
 
 /// Concatenates tensors along the last axis.
@@ -538,7 +524,7 @@ fn linear(x: &Tensor, w: &Tensor, b: &Tensor, layer: usize) -> Result<Tensor> {
 fn activate(z: &Tensor, act: Activation) -> Result<Tensor> {
     match act {
         Activation::Gelu => ops::gelu(z),
-        Activation::Relu => z.relu().ctx("relu"),
+        Activation::Relu => ops::relu(z),
     }
 }
 
@@ -547,7 +533,7 @@ fn activate(z: &Tensor, act: Activation) -> Result<Tensor> {
 fn activate_taped(z: &Tensor, act: Activation) -> Result<(Tensor, Tensor)> {
     match act {
         Activation::Gelu => ops::gelu_with_slope(z),
-        Activation::Relu => Ok((z.relu().ctx("relu")?, ops::relu_slope(z)?)),
+        Activation::Relu => Ok((ops::relu(z)?, ops::relu_slope(z)?)),
     }
 }
 

@@ -340,13 +340,89 @@ pub fn gelu_with_slope(z: &Tensor) -> Result<(Tensor, Tensor)> {
     Ok((as_tensor(y)?, as_tensor(slope)?))
 }
 
-/// `grad ⊙ 1[z > 0]`: the backward of ReLU (0 at the kink).
+/// max(z, 0), differentiable: candle's ReLU (the same bits forward and backward, 1 at the kink
+/// as candle has it), with the backward's mask built in one pass instead of candle's comparison
+/// against a zeros tensor (a third of an SAC update's time at 64×2 went there).
+pub fn relu(z: &Tensor) -> Result<Tensor> {
+    if !(z.device().is_cpu() && matches!(z.dtype(), DType::F32 | DType::F64)) {
+        return z.relu().ctx("relu");
+    }
+    z.contiguous().and_then(|z| z.apply_op1(ReluOp)).ctx("relu")
+}
+
+struct ReluOp;
+
+impl CustomOp1 for ReluOp {
+    fn name(&self) -> &'static str {
+        "gyro-relu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let out = match s {
+            CpuStorage::F32(v) => CpuStorage::F32(
+                contiguous(v, l, self.name())?
+                    .iter()
+                    .map(|x| x.max(0.0))
+                    .collect(),
+            ),
+            CpuStorage::F64(v) => CpuStorage::F64(
+                contiguous(v, l, self.name())?
+                    .iter()
+                    .map(|x| x.max(0.0))
+                    .collect(),
+            ),
+            other => candle_core::bail!("relu: unsupported dtype {:?}", other.dtype()),
+        };
+        Ok((out, l.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        arg: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        // A constant mask times the gradient, as candle's own backward: a second derivative
+        // through it is candle's too.
+        let mask = step_mask::<false>(arg)?;
+        Ok(Some(grad_res.mul(&mask)?))
+    }
+}
+
+/// 1[z > 0] (`STRICT`) or 1[z ≥ 0] in z's dtype (f32 or f64 on the CPU), in one branch-free pass.
+fn step_mask<const STRICT: bool>(z: &Tensor) -> candle_core::Result<Tensor> {
+    let z = z.detach().contiguous()?;
+    let (storage, layout) = z.storage_and_layout();
+    let (shape, dev) = (z.shape(), z.device());
+    match &*storage {
+        candle_core::Storage::Cpu(CpuStorage::F32(v)) => {
+            let m: Vec<f32> = contiguous(v, layout, "relu mask")?
+                .iter()
+                .map(|&x| (if STRICT { x > 0.0 } else { x >= 0.0 }) as u8 as f32)
+                .collect();
+            Tensor::from_vec(m, shape, dev)
+        }
+        candle_core::Storage::Cpu(CpuStorage::F64(v)) => {
+            let m: Vec<f64> = contiguous(v, layout, "relu mask")?
+                .iter()
+                .map(|&x| (if STRICT { x > 0.0 } else { x >= 0.0 }) as u8 as f64)
+                .collect();
+            Tensor::from_vec(m, shape, dev)
+        }
+        _ => candle_core::bail!("relu mask: an f32 or f64 CPU tensor expected"),
+    }
+}
+
+/// `grad ⊙ 1[z > 0]`: the backward of ReLU for hand-written passes (0 at the kink).
 pub fn relu_backward(z: &Tensor, grad: &Tensor) -> Result<Tensor> {
     grad.mul(&relu_slope(z)?).ctx("relu backward")
 }
 
 /// `1[z > 0]` in z's dtype: ReLU's derivative (0 at the kink).
 pub fn relu_slope(z: &Tensor) -> Result<Tensor> {
+    if z.device().is_cpu() && matches!(z.dtype(), DType::F32 | DType::F64) {
+        return step_mask::<true>(z).ctx("relu slope");
+    }
     z.gt(0.0)
         .and_then(|m| m.to_dtype(z.dtype()))
         .ctx("relu slope")
@@ -373,6 +449,39 @@ mod tests {
     fn xs64() -> Tensor {
         let v: Vec<f64> = (-40..=40).map(|i| i as f64 * 0.15).collect();
         Tensor::from_vec(v, 81, &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn relu_is_candles_relu_forward_and_backward_bit_for_bit() {
+        let dev = Device::Cpu;
+        let mut v: Vec<f32> = (-50..50).map(|i| i as f32 * 0.37).collect();
+        v.extend([0.0, -0.0, f32::INFINITY, f32::NEG_INFINITY, 1e-30, -1e-30]);
+        let n = v.len();
+        let bits = |t: &Tensor| -> Vec<u32> {
+            let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+            v.iter().map(|x| x.to_bits()).collect()
+        };
+        let g = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
+        let ours = Var::from_tensor(&Tensor::from_vec(v.clone(), n, &dev).unwrap()).unwrap();
+        let theirs = Var::from_tensor(&Tensor::from_vec(v, n, &dev).unwrap()).unwrap();
+        let (y, y_ref) = (
+            relu(ours.as_tensor()).unwrap(),
+            theirs.as_tensor().relu().unwrap(),
+        );
+        assert_eq!(bits(&y), bits(&y_ref));
+        let go = (y * &g).unwrap().sum_all().unwrap().backward().unwrap();
+        let gt = (y_ref * &g).unwrap().sum_all().unwrap().backward().unwrap();
+        let (go, gt) = (
+            go.get(ours.as_tensor()).unwrap(),
+            gt.get(theirs.as_tensor()).unwrap(),
+        );
+        assert_eq!(bits(go), bits(gt));
+        // The hand-written slope is 0 at the kink; in f64 as well.
+        let z = Tensor::new(&[-1.0f64, 0.0, 2.0], &dev).unwrap();
+        assert_eq!(
+            relu_slope(&z).unwrap().to_vec1::<f64>().unwrap(),
+            [0.0, 0.0, 1.0]
+        );
     }
 
     #[test]
