@@ -1,9 +1,12 @@
 #!/usr/bin/env bash
 # The learner's update speed against the official JAX TRQAM / QAM agents, side by side (issue 18).
 #
-# Usage: scripts/bench_jax_reference.sh TRQAM_CODE_DIR [--algos trqam,qam]
+# Usage: scripts/bench_jax_reference.sh TRQAM_CODE_DIR [--algos trqam,qam[,td3,sac]]
 #            [--sizes 64x2:2,128x2:2,256x3:2,512x4:10] [--rounds 3] [--seconds 5]
 #            [--bin target/release/gyro-server] [--venv DIR] [--json FILE]
+#
+# td3 and sac are timed against CleanRL-style JAX updates (scripts/jax_cleanrl_bench.py: one
+# jitted function per update, twin critics; the size's critic count is ignored for them).
 #
 # TRQAM_CODE_DIR is a checkout of the public TRQAM repository (its agents/ and utils/; it is not
 # part of this repository). The script makes a venv from PyPI (jax 0.10.2, flax 0.12.8, optax
@@ -55,10 +58,19 @@ for round in $(seq 1 "$rounds"); do
         for size in ${sizes//,/ }; do
             hidden=${size%%:*} critics=${size##*:}
             echo "== round $round: $algo $hidden, $critics critics" >&2
-            "$venv/bin/python" scripts/jax_reference_bench.py --code "$code" --algo "$algo" \
-                --hidden "$hidden" --critics "$critics" --seconds "$seconds" --json |
-                python3 -c 'import json,sys; d=json.loads(sys.stdin.read()); d["round"]=int(sys.argv[1]); print(json.dumps(d))' "$round" >>"$samples"
-            "$bin" bench learner --algo "$algo" --hidden "$hidden" --critics "$critics" \
+            ensemble=(--critics "$critics") cleanrl=false
+            if [ "$algo" = td3 ] || [ "$algo" = sac ]; then
+                critics=2 ensemble=() cleanrl=true
+            fi
+            if $cleanrl; then
+                "$venv/bin/python" scripts/jax_cleanrl_bench.py --algo "$algo" --hidden "$hidden" \
+                    --seconds "$seconds" --json
+            else
+                "$venv/bin/python" scripts/jax_reference_bench.py --code "$code" --algo "$algo" \
+                    --hidden "$hidden" --critics "$critics" --seconds "$seconds" --json
+            fi |
+                python3 -c 'import json,sys; d=json.loads(sys.stdin.read()); d.update(round=int(sys.argv[1]), critics=int(sys.argv[2])); print(json.dumps(d))' "$round" "$critics" >>"$samples"
+            "$bin" bench learner --algo "$algo" --hidden "$hidden" "${ensemble[@]}" \
                 --batch 256 --seconds "$seconds" --json 2>/dev/null |
                 python3 -c 'import json,sys; d=json.loads(sys.stdin.read()); d.update(impl="gyro", algo=sys.argv[2], hidden=sys.argv[3], critics=int(sys.argv[4]), round=int(sys.argv[1])); print(json.dumps(d))' \
                     "$round" "$algo" "$hidden" "$critics" >>"$samples"
@@ -72,7 +84,7 @@ import json, statistics, sys
 rows = [json.loads(l) for l in open(sys.argv[1])]
 cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "?")
 print(f"machine: {cpu}, {len([l for l in open('/proc/cpuinfo') if l.startswith('processor')])} cores; "
-      f"jax {next(r['jax'] for r in rows if r['impl'] == 'jax-reference')}")
+      f"jax {next(r['jax'] for r in rows if r['impl'].startswith('jax'))}; td3/sac against CleanRL-style JAX updates")
 print()
 print("| algorithm | network | JAX updates/s | ours updates/s | ours / JAX (per round) |")
 print("|---|---|---:|---:|---:|")
@@ -84,7 +96,7 @@ for r in rows:
 def fmt(v):
     return f"{statistics.median(v):.1f} ({min(v):.1f}–{max(v):.1f})"
 for algo, hidden, critics in keys:
-    jax = {r["round"]: r["updates_per_s"] for r in rows if r["impl"] == "jax-reference" and (r["algo"], r["hidden"], r["critics"]) == (algo, hidden, critics)}
+    jax = {r["round"]: r["updates_per_s"] for r in rows if r["impl"].startswith("jax") and (r["algo"], r["hidden"], r["critics"]) == (algo, hidden, critics)}
     ours = {r["round"]: r["updates_per_s"] for r in rows if r["impl"] == "gyro" and (r["algo"], r["hidden"], r["critics"]) == (algo, hidden, critics)}
     ratios = [ours[k] / jax[k] for k in jax if k in ours]
     print(f"| {algo} | {hidden}, {critics} critics | {fmt(list(jax.values()))} | {fmt(list(ours.values()))} | "

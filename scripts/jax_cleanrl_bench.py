@@ -36,13 +36,19 @@ class Mlp(nn.Module):
         return nn.Dense(self.out)(x)
 
 
-def td3(widths, key):
-    actor, critic = Mlp(widths, ACT), Mlp(widths, 1)
+def networks(widths, actor_out, key):
+    """An actor with `actor_out` outputs, twin critics on [s; a] (vmapped), their parameters."""
+    actor, critic = Mlp(widths, actor_out), Mlp(widths, 1)
     k1, k2, k3 = jax.random.split(key, 3)
     obs0, act0 = jnp.zeros((1, OBS)), jnp.zeros((1, ACT))
     pa = actor.init(k1, obs0)
     pq = jax.vmap(lambda k: critic.init(k, jnp.concatenate([obs0, act0], -1)))(
         jax.random.split(k2, 2))
+    return actor, critic, pa, pq, k3
+
+
+def td3(widths, key):
+    actor, critic, pa, pq, k3 = networks(widths, ACT, key)
     opt = optax.adam(3e-4)
     state = dict(pa=pa, pq=pq, ta=pa, tq=pq, oa=opt.init(pa), oq=opt.init(pq), key=k3)
     pi = lambda p, o: jnp.tanh(actor.apply(p, o))
@@ -74,12 +80,7 @@ def td3(widths, key):
 
 
 def sac(widths, key):
-    actor, critic = Mlp(widths, 2 * ACT), Mlp(widths, 1)
-    k1, k2, k3 = jax.random.split(key, 3)
-    obs0, act0 = jnp.zeros((1, OBS)), jnp.zeros((1, ACT))
-    pa = actor.init(k1, obs0)
-    pq = jax.vmap(lambda k: critic.init(k, jnp.concatenate([obs0, act0], -1)))(
-        jax.random.split(k2, 2))
+    actor, critic, pa, pq, k3 = networks(widths, 2 * ACT, key)
     opt = optax.adam(3e-4)
     log_alpha = jnp.zeros(())
     state = dict(pa=pa, pq=pq, tq=pq, la=log_alpha, oa=opt.init(pa), oq=opt.init(pq),
@@ -150,7 +151,7 @@ def main():
         jax.block_until_ready(state)
         n += 1
     rate = n / (time.perf_counter() - t0)
-    out = dict(side="jax-cleanrl", algo=args.algo, hidden=args.hidden, batch=BATCH,
+    out = dict(impl="jax-cleanrl", algo=args.algo, hidden=args.hidden, batch=BATCH,
                updates_per_s=rate, jax=jax.__version__, cpus=os.cpu_count())
     print(json.dumps(out) if args.json else f"{args.algo} {args.hidden}: {rate:.1f} updates/s")
 
