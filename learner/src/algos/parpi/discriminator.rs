@@ -269,12 +269,8 @@ pub fn disc_forward(layers: &[DiscLayer], x: &Tensor) -> Result<(Tensor, Vec<Ten
         if i == last {
             return Ok((z.squeeze(1).ctx("f")?, masks));
         }
-        masks.push(
-            z.gt(0.0)
-                .and_then(|m| m.to_dtype(z.dtype()))
-                .ctx("ReLU mask")?,
-        );
-        h = z.relu().ctx("ReLU")?;
+        masks.push(crate::ops::relu_slope(&z)?);
+        h = crate::ops::relu(&z)?;
     }
     Err(invalid("a discriminator has at least one layer"))
 }
