@@ -198,6 +198,22 @@ fn contiguous<'a, T>(data: &'a [T], layout: &Layout, op: &str) -> candle_core::R
     }
 }
 
+/// A custom op's CPU forward over a contiguous f32 or f64 input, elementwise (same shape out).
+fn elementwise(
+    s: &CpuStorage,
+    l: &Layout,
+    op: &str,
+    f32s: impl FnOnce(&[f32]) -> Vec<f32>,
+    f64s: impl FnOnce(&[f64]) -> Vec<f64>,
+) -> candle_core::Result<(CpuStorage, Shape)> {
+    let out = match s {
+        CpuStorage::F32(v) => CpuStorage::F32(f32s(contiguous(v, l, op)?)),
+        CpuStorage::F64(v) => CpuStorage::F64(f64s(contiguous(v, l, op)?)),
+        other => candle_core::bail!("{op}: unsupported dtype {:?}", other.dtype()),
+    };
+    Ok((out, l.shape().clone()))
+}
+
 struct GeluOp;
 
 impl CustomOp1 for GeluOp {
@@ -206,20 +222,13 @@ impl CustomOp1 for GeluOp {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let out = match s {
-            CpuStorage::F32(v) => CpuStorage::F32(gelu_loops::forward(
-                gelu_loops::best(),
-                contiguous(v, l, self.name())?,
-            )),
-            CpuStorage::F64(v) => CpuStorage::F64(
-                contiguous(v, l, self.name())?
-                    .iter()
-                    .map(|&x| gelu_f64(x))
-                    .collect(),
-            ),
-            other => candle_core::bail!("gelu: unsupported dtype {:?}", other.dtype()),
-        };
-        Ok((out, l.shape().clone()))
+        elementwise(
+            s,
+            l,
+            self.name(),
+            |x| gelu_loops::forward(gelu_loops::best(), x),
+            |x| x.iter().map(|&x| gelu_f64(x)).collect(),
+        )
     }
 
     fn bwd(
@@ -358,22 +367,13 @@ impl CustomOp1 for ReluOp {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let out = match s {
-            CpuStorage::F32(v) => CpuStorage::F32(
-                contiguous(v, l, self.name())?
-                    .iter()
-                    .map(|x| x.max(0.0))
-                    .collect(),
-            ),
-            CpuStorage::F64(v) => CpuStorage::F64(
-                contiguous(v, l, self.name())?
-                    .iter()
-                    .map(|x| x.max(0.0))
-                    .collect(),
-            ),
-            other => candle_core::bail!("relu: unsupported dtype {:?}", other.dtype()),
-        };
-        Ok((out, l.shape().clone()))
+        elementwise(
+            s,
+            l,
+            self.name(),
+            |x| x.iter().map(|x| x.max(0.0)).collect(),
+            |x| x.iter().map(|x| x.max(0.0)).collect(),
+        )
     }
 
     fn bwd(

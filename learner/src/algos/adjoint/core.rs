@@ -588,39 +588,20 @@ impl AmCore {
                 this.lane(batch, target_x0.as_ref(), &draws, scales, fixed, true)?,
             )]
         } else {
-            let parts = lanes
-                .iter()
-                .map(|&(start, rows)| {
-                    let x0 = match &target_x0 {
-                        Some(x0) => Some(x0.narrow(0, start, rows).ctx("target x₀ rows")?),
-                        None => None,
-                    };
-                    Ok((batch.rows(start, rows)?, x0, draws.rows(start, rows)?))
-                })
-                .collect::<Result<Vec<_>>>()?;
-            let [first, second] = &parts[..] else {
-                unreachable!("lanes() gives one or two lanes")
+            let part = |(start, rows): (usize, usize)| -> Result<_> {
+                let x0 = match &target_x0 {
+                    Some(x0) => Some(x0.narrow(0, start, rows).ctx("target x₀ rows")?),
+                    None => None,
+                };
+                Ok((batch.rows(start, rows)?, x0, draws.rows(start, rows)?))
             };
+            let ((b1, x1, d1), (b2, x2, d2)) = (part(lanes[0])?, part(lanes[1])?);
             let (first, second) = fork(
                 "the second lane of the update",
-                || this.lane(&first.0, first.1.as_ref(), &first.2, scales, fixed, false),
-                || {
-                    this.lane(
-                        &second.0,
-                        second.1.as_ref(),
-                        &second.2,
-                        scales,
-                        fixed,
-                        false,
-                    )
-                },
+                || this.lane(&b1, x1.as_ref(), &d1, scales, fixed, false),
+                || this.lane(&b2, x2.as_ref(), &d2, scales, fixed, false),
             );
-            let results = [first, second];
-            lanes
-                .iter()
-                .zip(results)
-                .map(|(&(_, rows), lane)| Ok((rows, lane?)))
-                .collect::<Result<Vec<_>>>()?
+            vec![(lanes[0].1, first?), (lanes[1].1, second?)]
         };
         let total = b as f64;
         let mean = |f: &dyn Fn(&Lane) -> f64| {
