@@ -13,6 +13,9 @@
 //! 3. temperature: L_α = −log α · (mean sg(log π(a_π|s)) + H̄), H̄ = −dim A by default;
 //! 4. Polyak: Q̄ ← τ Q + (1 − τ) Q̄.
 //!
+//! Steps 1 and 2 each run as two lanes of rows on both cores (`kit::lanes`: every loss is a mean
+//! over rows); all draws are made for the whole batch first, so a seed gives the same numbers.
+//!
 //! The log-density of a = tanh u, u ~ N(μ, σ²), is the numerically stable form of spec §5:
 //! log π(a|s) = Σ_i [log N(u_i; μ_i, σ_i) − 2(log 2 − u_i − softplus(−2u_i))], the last term being
 //! log(1 − tanh² u_i) without cancellation at large |u|.
@@ -73,20 +76,48 @@ impl Algorithm for Sac {
     fn update(&mut self, batch: &Batch, rng: &mut RunRng) -> Result<Vec<Metric>> {
         let bt = self.core.tensors(batch)?;
         let alpha = self.core.alpha()?;
+        let discount = self.core.config().discount;
+        let rows = bt.row_count()?;
+        // The whole batch's draws first, in the order of steps 1 and 2: the lanes (two halves of
+        // the rows on both cores, kit::lanes) then read rows of them.
+        let next_eps = self.core.noise(rows, rng)?;
+        let pi_eps = self.core.noise(rows, rng)?;
         // 1. critic: y = r + γ(1 − terminal)(min_j Q̄_j(s′, ã′) − α log π(ã′|s′))
-        let next = self.core.soft_value(&bt.s2, alpha, rng, None)?;
-        let y = td_target(&bt, self.core.config().discount, &next)?;
-        let (critic_loss, q_mean, skip_q) = self.core.critic_step(&bt, &y)?;
-        // 2. policy: L_π = mean(α log π(a_π|s) − min_j Q_j(s, a_π))
-        let pi = self.core.sample_tracked(&bt.s, rng)?;
-        let q_pi = self.core.critic().min_q(&bt.s, &pi.a)?;
-        let actor_loss = (&pi.log_prob * alpha)
-            .and_then(|l| l - q_pi)
-            .and_then(|l| l.mean_all())
-            .ctx("L_π")?;
-        let mean_log_prob = scalar(&pi.log_prob.mean_all().ctx("mean log π")?)?;
-        let actor_value = scalar(&actor_loss)?;
-        let skip_pi = self.core.policy_step(&actor_loss)?;
+        let core = &self.core;
+        let critic = in_lanes("SAC's critic lanes", rows, |start, len| {
+            let bt = bt.rows(start, len)?;
+            let eps = next_eps.narrow(0, start, len).ctx("ã′ noise rows")?;
+            let next = core.soft_value_with(&bt.s2, alpha, &eps, None)?;
+            core.critic_grads(&bt, &td_target(&bt, discount, &next)?)
+        })?;
+        let (critic_loss, q_mean) = (lane_mean(&critic, |c| c.1), lane_mean(&critic, |c| c.2));
+        let grads = merge_lane_grads(
+            critic.iter().map(|(rows, c)| (*rows, &c.0)),
+            &[core.critic().store()],
+        )?;
+        let skip_q = self.core.critic_grads_step(grads)?;
+        // 2. policy, on the stepped critic: L_π = mean(α log π(a_π|s) − min_j Q_j(s, a_π))
+        let core = &self.core;
+        let policy = in_lanes("SAC's policy lanes", rows, |start, len| {
+            let s = bt.s.narrow(0, start, len).ctx("state rows")?;
+            let eps = pi_eps.narrow(0, start, len).ctx("a_π noise rows")?;
+            let pi = core.sample_tracked_with(&s, &eps)?;
+            let q_pi = core.critic().min_q(&s, &pi.a)?;
+            let loss = (&pi.log_prob * alpha)
+                .and_then(|l| l - q_pi)
+                .and_then(|l| l.mean_all())
+                .ctx("L_π")?;
+            let mean_log_prob = scalar(&pi.log_prob.mean_all().ctx("mean log π")?)?;
+            let grads = loss.backward().ctx("backward of L_π")?;
+            Ok((grads, scalar(&loss)?, mean_log_prob))
+        })?;
+        let (actor_value, mean_log_prob) =
+            (lane_mean(&policy, |p| p.1), lane_mean(&policy, |p| p.2));
+        let grads = merge_lane_grads(
+            policy.iter().map(|(rows, p)| (*rows, &p.0)),
+            &[core.policy_store()],
+        )?;
+        let skip_pi = self.core.policy_grads_step(grads)?;
         // 3. temperature, 4. Polyak
         self.core.temperature_step(mean_log_prob)?;
         self.core.polyak()?;

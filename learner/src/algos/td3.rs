@@ -34,6 +34,7 @@ pub struct Td3Objective;
 
 impl ActorObjective for Td3Objective {
     const NAME: &'static str = "td3";
+    const PER_ROW: bool = true;
     fn actor_loss(
         &self,
         _: &BatchTensors,

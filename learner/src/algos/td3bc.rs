@@ -75,6 +75,8 @@ pub struct Td3BcObjective {
 
 impl ActorObjective for Td3BcObjective {
     const NAME: &'static str = "td3bc";
+    /// λ = α / mean_b |Q_1| is a statistic of the whole batch.
+    const PER_ROW: bool = false;
     fn actor_loss(
         &self,
         bt: &BatchTensors,
@@ -169,10 +171,7 @@ mod tests {
                 )
                 .unwrap();
                 let bt = agent.core.batch(&batch).unwrap();
-                let pi = agent.core.actor_action(&bt.s).unwrap();
-                let q = agent.core.q1(&bt.s, &pi).unwrap();
-                let (loss, _) = agent.objective.actor_loss(&bt, &pi, &q).unwrap();
-                agent.core.actor_step(&loss).unwrap();
+                agent.core.actor_step(&agent.objective, &bt).unwrap();
             }
             policy_mean(&mut agent)
         };

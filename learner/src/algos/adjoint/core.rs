@@ -63,22 +63,6 @@ impl UpdateDraws {
     }
 }
 
-/// Rows below which an update is not split into two lanes: at 64×2 a 32-row half still gains
-/// from the second core, smaller ones lose it to the thread hand-off.
-const MIN_LANE_ROWS: usize = 32;
-
-/// The row ranges (start, len) of an update's lanes: two halves of the batch from 2·32 rows on,
-/// the whole batch below. It depends on the batch size alone (not on the machine's threads), so a
-/// seed gives the same numbers everywhere.
-fn lanes(rows: usize) -> Vec<(usize, usize)> {
-    if rows >= 2 * MIN_LANE_ROWS {
-        let first = rows.div_ceil(2);
-        vec![(0, first), (first, rows - first)]
-    } else {
-        vec![(0, rows)]
-    }
-}
-
 /// Everything one lane of an update computes on its rows: the gradients of its losses (means over
 /// its rows) and their values.
 struct Lane {
@@ -86,33 +70,6 @@ struct Lane {
     /// (L_Q, mean Q(s, a)); `None` with a fixed critic.
     critic: Option<(f64, f64)>,
     policy: PolicyHalf,
-}
-
-/// Σ_l w_l·g_l for every parameter of `stores`, w_l = (rows of lane l) / (rows of the batch):
-/// the lanes' means become the batch's mean.
-fn merge_lanes(lanes: &[(usize, Lane)], stores: &[&ParamStore]) -> Result<GradStore> {
-    let total: usize = lanes.iter().map(|(rows, _)| rows).sum();
-    let mut merged = GradStore::default();
-    for store in stores {
-        for (name, var) in store.iter() {
-            let ctx = || format!("merging the lanes' gradients of {name}");
-            let mut sum: Option<Tensor> = None;
-            for (rows, lane) in lanes {
-                let Some(g) = lane.grads.get(var.as_tensor()) else {
-                    continue;
-                };
-                let g = g.affine(*rows as f64 / total as f64, 0.0).with_ctx(ctx)?;
-                sum = Some(match sum {
-                    None => g,
-                    Some(s) => (s + g).with_ctx(ctx)?,
-                });
-            }
-            if let Some(g) = sum {
-                merged.insert(var.as_tensor(), g.detach());
-            }
-        }
-    }
-    Ok(merged)
 }
 
 /// What the policy half of an update hands back: gradients of v_ψ (L_BC) and v_θ (L_AM) and
@@ -581,35 +538,24 @@ impl AmCore {
             )?,
         };
         let this = &*self;
-        let lanes = lanes(b);
-        let lanes: Vec<(usize, Lane)> = if let [(_, rows)] = lanes[..] {
+        // Below 2·MIN_LANE_ROWS rows one lane, its critic beside its policy chain; otherwise
+        // two lanes of rows, one per core.
+        let lanes: Vec<(usize, Lane)> = if row_lanes(b).len() == 1 {
             vec![(
-                rows,
+                b,
                 this.lane(batch, target_x0.as_ref(), &draws, scales, fixed, true)?,
             )]
         } else {
-            let part = |(start, rows): (usize, usize)| -> Result<_> {
+            in_lanes("the lanes of the update", b, |start, rows| {
                 let x0 = match &target_x0 {
                     Some(x0) => Some(x0.narrow(0, start, rows).ctx("target x₀ rows")?),
                     None => None,
                 };
-                Ok((batch.rows(start, rows)?, x0, draws.rows(start, rows)?))
-            };
-            let ((b1, x1, d1), (b2, x2, d2)) = (part(lanes[0])?, part(lanes[1])?);
-            let (first, second) = fork(
-                "the second lane of the update",
-                || this.lane(&b1, x1.as_ref(), &d1, scales, fixed, false),
-                || this.lane(&b2, x2.as_ref(), &d2, scales, fixed, false),
-            );
-            vec![(lanes[0].1, first?), (lanes[1].1, second?)]
+                let (batch, draws) = (batch.rows(start, rows)?, draws.rows(start, rows)?);
+                this.lane(&batch, x0.as_ref(), &draws, scales, fixed, false)
+            })?
         };
-        let total = b as f64;
-        let mean = |f: &dyn Fn(&Lane) -> f64| {
-            lanes
-                .iter()
-                .map(|(rows, lane)| *rows as f64 / total * f(lane))
-                .sum::<f64>()
-        };
+        let mean = |f: &dyn Fn(&Lane) -> f64| lane_mean(&lanes, f);
         let (critic_value, q_mean) = match fixed {
             None => (
                 mean(&|l| l.critic.map_or(0.0, |c| c.0)),
@@ -627,7 +573,7 @@ impl AmCore {
             if fixed.is_none() {
                 stores.push(&self.critic_store);
             }
-            merge_lanes(&lanes, &stores)?
+            merge_lane_grads(lanes.iter().map(|(rows, l)| (*rows, &l.grads)), &stores)?
         };
         let skipped = self.step(grads, fixed.is_none())?;
         if fixed.is_none() {

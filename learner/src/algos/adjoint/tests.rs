@@ -600,11 +600,7 @@ fn two_lanes_give_the_whole_batchs_gradients_and_telemetry() {
     };
     let core = AmCore::new(&config, &mut rng).unwrap();
     let rows = 71;
-    assert_eq!(lanes(rows), vec![(0, 36), (36, 35)]);
-    assert_eq!(
-        lanes(2 * MIN_LANE_ROWS - 1),
-        vec![(0, 2 * MIN_LANE_ROWS - 1)]
-    );
+    assert_eq!(row_lanes(rows), vec![(0, 36), (36, 35)]);
     let batch = random_batch(&mut rng, rows).unwrap();
     let (d, dev) = (2, Device::Cpu);
     let x0 = normal(&mut rng, (rows, d), DType::F32, &dev).unwrap();
@@ -622,7 +618,7 @@ fn two_lanes_give_the_whole_batchs_gradients_and_telemetry() {
     let whole = core
         .lane(&batch, Some(&x0), &draws, scales, None, true)
         .unwrap();
-    let split: Vec<(usize, Lane)> = lanes(rows)
+    let split: Vec<(usize, Lane)> = row_lanes(rows)
         .into_iter()
         .map(|(start, n)| {
             let lane = core
@@ -639,7 +635,7 @@ fn two_lanes_give_the_whole_batchs_gradients_and_telemetry() {
         })
         .collect();
     let stores = [&core.critic_store, &core.bc_store, &core.policy_store];
-    let merged = merge_lanes(&split, &stores).unwrap();
+    let merged = merge_lane_grads(split.iter().map(|(n, l)| (*n, &l.grads)), &stores).unwrap();
     for store in stores {
         for (name, var) in store.iter() {
             let want = vec_f64(whole.grads.get(var.as_tensor()).unwrap());

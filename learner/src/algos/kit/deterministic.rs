@@ -8,6 +8,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
+use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor};
 use gyro_sim::{ACT_DIM, OBS_DIM};
 use serde::{Deserialize, Serialize};
@@ -22,8 +23,9 @@ use crate::replay::Batch;
 use crate::rng::{normal, RunRng};
 
 use super::{
-    act_rows, adam_step, batch_tensors, check_actor_critic, parse_f64, parse_hidden, parse_usize,
-    read_state, scalar, td_target, write_state, BatchTensors, TwinCritic,
+    act_rows, batch_tensors, check_actor_critic, grads_step, in_lanes, lane_mean, merge_lane_grads,
+    parse_f64, parse_hidden, parse_usize, read_state, scalar, td_target, write_state, BatchTensors,
+    TwinCritic,
 };
 
 /// TD3 hyperparameters.
@@ -196,6 +198,11 @@ pub fn smoothed_target_action(
     rng: &mut RunRng,
 ) -> Result<Tensor> {
     let xi = normal(rng, a.shape(), a.dtype(), a.device())?;
+    smoothed_with(a, &xi, noise_std, noise_clip)
+}
+
+/// Target policy smoothing with the given standard normal `xi` (a's shape).
+fn smoothed_with(a: &Tensor, xi: &Tensor, noise_std: f64, noise_clip: f64) -> Result<Tensor> {
     (xi * noise_std)
         .and_then(|n| n.clamp(-noise_clip, noise_clip))
         .and_then(|n| n + a)
@@ -310,32 +317,44 @@ impl DeterministicCore {
     }
 
     /// The critic step: target policy smoothing ã′ = clip(μ̄(s′) + clip(σ̃ξ, −c, c), −1, 1),
-    /// y = r + γ(1 − terminal) min_j Q̄_j(s′, ã′), L_Q = Σ_j mean (Q_j(s, a) − y)², one Adam step.
-    /// Counts the update; returns its telemetry and whether the gradient was non-finite.
+    /// y = r + γ(1 − terminal) min_j Q̄_j(s′, ã′), L_Q = Σ_j mean (Q_j(s, a) − y)², one Adam step,
+    /// the batch run as two lanes of rows ([`in_lanes`]). Counts the update; returns its
+    /// telemetry and whether the gradient was non-finite.
     pub fn critic_step(
         &mut self,
         bt: &BatchTensors,
         rng: &mut RunRng,
     ) -> Result<(Vec<Metric>, bool)> {
         let c = &self.config;
-        let a2 = Self::mu(&self.actor_target.detached(), &bt.s2)?;
-        let a2 = smoothed_target_action(&a2, c.target_noise, c.noise_clip, rng)?;
-        let next = self.critic.target_q(&bt.s2, &a2)?.min(0).ctx("min_j Q̄_j")?;
-        let y = td_target(bt, c.discount, &next)?;
-        let (loss, q_mean) = self.critic.td_loss(&bt.s, &bt.a, &y)?;
-        let critic_loss = scalar(&loss)?;
-        let skipped = adam_step(
-            &loss,
+        let rows = bt.row_count()?;
+        let xi = normal(rng, (rows, c.act_dim), DType::F32, &Device::Cpu)?;
+        let this = &*self;
+        let lanes = in_lanes("TD3's critic lanes", rows, |start, len| {
+            let bt = bt.rows(start, len)?;
+            let a2 = Self::mu(&this.actor_target.detached(), &bt.s2)?;
+            let xi = xi.narrow(0, start, len).ctx("smoothing noise rows")?;
+            let a2 = smoothed_with(&a2, &xi, c.target_noise, c.noise_clip)?;
+            let next = this.critic.target_q(&bt.s2, &a2)?.min(0).ctx("min_j Q̄_j")?;
+            let y = td_target(&bt, c.discount, &next)?;
+            let (loss, q_mean) = this.critic.td_loss(&bt.s, &bt.a, &y)?;
+            let grads = loss.backward().ctx("backward of L_Q")?;
+            Ok((grads, scalar(&loss)?, q_mean))
+        })?;
+        let metrics = vec![
+            ("train/critic_loss".to_string(), lane_mean(&lanes, |l| l.1)),
+            ("train/q_mean".to_string(), lane_mean(&lanes, |l| l.2)),
+        ];
+        let grads = merge_lane_grads(
+            lanes.iter().map(|(rows, l)| (*rows, &l.0)),
+            &[self.critic.store()],
+        )?;
+        let skipped = grads_step(
+            grads,
             self.critic.store(),
             &mut self.adam_critic,
-            c.grad_clip,
-            "L_Q",
+            self.config.grad_clip,
         )?;
         self.updates += 1;
-        let metrics = vec![
-            ("train/critic_loss".to_string(), critic_loss),
-            ("train/q_mean".to_string(), q_mean),
-        ];
         Ok((metrics, skipped))
     }
 
@@ -354,20 +373,47 @@ impl DeterministicCore {
         self.critic.net().detached().member(0)?.forward_cat(&[s, a])
     }
 
-    /// One Adam step of the actor on `loss`, then the Polyak updates of the critic and actor
-    /// targets (τ). Returns whether the gradient was non-finite.
-    pub fn actor_step(&mut self, loss: &Tensor) -> Result<bool> {
-        let c = &self.config;
-        let skipped = adam_step(
-            loss,
-            &self.actor_store,
-            &mut self.adam_actor,
-            c.grad_clip,
-            "L_μ",
+    /// The actor step on `objective`, the batch run as two lanes of rows where the objective
+    /// allows ([`ActorObjective::PER_ROW`]): one Adam step on L_μ, then the Polyak updates of the
+    /// critic and actor targets (τ). Returns L_μ with the objective's telemetry, and whether the
+    /// gradient was non-finite.
+    pub fn actor_step<O: ActorObjective>(
+        &mut self,
+        objective: &O,
+        bt: &BatchTensors,
+    ) -> Result<(Vec<Metric>, bool)> {
+        let rows = bt.row_count()?;
+        let this = &*self;
+        let lane = |start: usize, len: usize| -> Result<(GradStore, Vec<Metric>)> {
+            let bt = bt.rows(start, len)?;
+            let pi = this.actor_action(&bt.s)?;
+            let q = this.q1(&bt.s, &pi)?;
+            let (loss, extra) = objective.actor_loss(&bt, &pi, &q)?;
+            let mut metrics = vec![("train/actor_loss".to_string(), scalar(&loss)?)];
+            metrics.extend(extra);
+            Ok((loss.backward().ctx("backward of L_μ")?, metrics))
+        };
+        let lanes = if O::PER_ROW {
+            in_lanes("TD3's actor lanes", rows, lane)?
+        } else {
+            vec![(rows, lane(0, rows)?)]
+        };
+        let metrics = lanes[0]
+            .1
+             .1
+            .iter()
+            .enumerate()
+            .map(|(i, (name, _))| (name.clone(), lane_mean(&lanes, |l| l.1[i].1)))
+            .collect();
+        let grads = merge_lane_grads(
+            lanes.iter().map(|(rows, l)| (*rows, &l.0)),
+            &[&self.actor_store],
         )?;
+        let c = &self.config;
+        let skipped = grads_step(grads, &self.actor_store, &mut self.adam_actor, c.grad_clip)?;
         self.critic.polyak(c.tau)?;
         polyak_update(&self.actor_target_store, &self.actor_store, c.tau)?;
-        Ok(skipped)
+        Ok((metrics, skipped))
     }
 
     /// Acting: μ(s), plus N(0, `action_noise`²) clipped to [−1, 1] when exploring.
@@ -436,9 +482,12 @@ impl DeterministicCore {
 }
 
 /// The actor's loss of a deterministic-actor algorithm, the one thing TD3 and TD3+BC differ in.
-pub trait ActorObjective: Send + 'static {
+pub trait ActorObjective: Send + Sync + 'static {
     /// The algorithm's name (its checkpoints' prefix).
     const NAME: &'static str;
+    /// Whether L_μ is a mean over rows of terms of one row each, so that the batch's gradient is
+    /// the row-weighted sum of its lanes' ([`in_lanes`]); false where a batch statistic enters.
+    const PER_ROW: bool;
     /// L_μ from the batch, the actor's action a_π = μ_φ(s) (with its graph) and Q_1(s, a_π)
     /// `[B, 1]` (critic weights detached); returns it with any telemetry of its own.
     fn actor_loss(
@@ -495,12 +544,9 @@ impl<O: ActorObjective> Algorithm for DeterministicAgent<O> {
         let mut skipped = critic_skipped as u8;
         // 2. delayed actor step on the objective, then both Polyak updates
         if self.core.actor_due() {
-            let pi = self.core.actor_action(&bt.s)?;
-            let q = self.core.q1(&bt.s, &pi)?;
-            let (loss, extra) = self.objective.actor_loss(&bt, &pi, &q)?;
-            metrics.push(("train/actor_loss".to_string(), scalar(&loss)?));
-            metrics.extend(extra);
-            skipped += self.core.actor_step(&loss)? as u8;
+            let (actor_metrics, actor_skipped) = self.core.actor_step(&self.objective, &bt)?;
+            metrics.extend(actor_metrics);
+            skipped += actor_skipped as u8;
         }
         metrics.push(("train/nonfinite_grads".to_string(), skipped as f64));
         Ok(metrics)

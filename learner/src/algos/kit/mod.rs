@@ -6,6 +6,7 @@
 //! | [`config`] | `key=value` settings: parsers, reflection over flat serde configs, JSON round trip |
 //! | [`flops`] | FLOP estimates of one update (spec §8's row-forward count) |
 //! | [`fork`] | two-way fork–join of an update's independent parts on a persistent helper thread |
+//! | [`lanes`] | an update's batch as two lanes of rows on both cores, their gradients merged |
 //! | [`tensors`] | batch tensors, TD target, observations in / actions out, one clipped Adam step |
 //! | [`checkpoint`] | the checkpoint `state.json` (algorithm, configuration, counters), exact f64s |
 //! | [`deterministic`] | TD3's configuration and the deterministic-actor core TD3 and TD3+BC compose |
@@ -21,6 +22,7 @@ pub mod deterministic;
 pub mod ensemble;
 pub mod flops;
 pub mod fork;
+pub mod lanes;
 pub mod soft;
 pub mod tanh_gaussian;
 pub mod tensors;
@@ -34,6 +36,7 @@ pub use deterministic::*;
 pub use ensemble::*;
 pub use flops::*;
 pub use fork::*;
+pub use lanes::*;
 pub use soft::*;
 pub use tanh_gaussian::*;
 pub use tensors::*;

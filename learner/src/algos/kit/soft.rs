@@ -5,6 +5,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
+use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
@@ -16,8 +17,8 @@ use crate::replay::Batch;
 use crate::rng::{normal, RunRng};
 
 use super::{
-    act_rows, adam_step, batch_tensors, check_actor_critic, parse_bool, parse_f64, parse_hidden,
-    parse_usize, scalar, BatchTensors, PolicySample, TanhGaussian, TwinCritic,
+    act_rows, adam_step, batch_tensors, check_actor_critic, grads_step, parse_bool, parse_f64,
+    parse_hidden, parse_usize, scalar, BatchTensors, PolicySample, TanhGaussian, TwinCritic,
 };
 use gyro_sim::{ACT_DIM, OBS_DIM};
 
@@ -273,7 +274,13 @@ impl SoftCore {
     /// A draw from π(·|s) through the tracked policy weights (gradients reach φ).
     pub fn sample_tracked(&self, s: &Tensor, rng: &mut RunRng) -> Result<PolicySample> {
         let eps = self.noise(s.dim(0).ctx("rows")?, rng)?;
-        self.policy.sample(&self.policy.mlp().weights(), s, &eps)
+        self.sample_tracked_with(s, &eps)
+    }
+
+    /// The draw tanh(μ + σ ε) of the given standard normal `eps` `[B, d]`, through the tracked
+    /// policy weights.
+    pub(crate) fn sample_tracked_with(&self, s: &Tensor, eps: &Tensor) -> Result<PolicySample> {
+        self.policy.sample(&self.policy.mlp().weights(), s, eps)
     }
 
     /// A draw from π(·|s) with no graph.
@@ -291,7 +298,19 @@ impl SoftCore {
         rng: &mut RunRng,
         prior: Option<LogPrior<'_>>,
     ) -> Result<Tensor> {
-        let next = self.sample_detached(s2, rng)?;
+        let eps = self.noise(s2.dim(0).ctx("rows")?, rng)?;
+        self.soft_value_with(s2, alpha, &eps, prior)
+    }
+
+    /// [`SoftCore::soft_value`] with ã′ = tanh(μ + σ ε) of the given standard normal `eps`.
+    pub(crate) fn soft_value_with(
+        &self,
+        s2: &Tensor,
+        alpha: f64,
+        eps: &Tensor,
+        prior: Option<LogPrior<'_>>,
+    ) -> Result<Tensor> {
+        let next = self.policy.sample(&self.policy.mlp().detached(), s2, eps)?;
         let q2 = self.critic.target_q(s2, &next.a)?.min(0).ctx("min_j Q̄_j")?;
         let mut penalty = next.log_prob.clone();
         if let Some(log_prior) = prior {
@@ -306,16 +325,30 @@ impl SoftCore {
         bt: &BatchTensors,
         y: &Tensor,
     ) -> Result<(f64, f64, bool)> {
+        let (grads, value, q_mean) = self.critic_grads(bt, y)?;
+        Ok((value, q_mean, self.critic_grads_step(grads)?))
+    }
+
+    /// The gradients of L_Q on the target `y` (rows of a lane or the whole batch), with L_Q and
+    /// mean Q.
+    pub(crate) fn critic_grads(
+        &self,
+        bt: &BatchTensors,
+        y: &Tensor,
+    ) -> Result<(GradStore, f64, f64)> {
         let (loss, q_mean) = self.critic.td_loss(&bt.s, &bt.a, &y.detach())?;
-        let value = scalar(&loss)?;
-        let skipped = adam_step(
-            &loss,
+        let grads = loss.backward().ctx("backward of L_Q")?;
+        Ok((grads, scalar(&loss)?, q_mean))
+    }
+
+    /// One critic Adam step on (merged) gradients of L_Q; returns skipped.
+    pub(crate) fn critic_grads_step(&mut self, grads: GradStore) -> Result<bool> {
+        grads_step(
+            grads,
             self.critic.store(),
             &mut self.adam_critic,
             self.config.grad_clip,
-            "L_Q",
-        )?;
-        Ok((value, q_mean, skipped))
+        )
     }
 
     /// One policy step on `loss` (built from [`SoftCore::sample_tracked`]); returns skipped.
@@ -327,6 +360,21 @@ impl SoftCore {
             self.config.grad_clip,
             "L_π",
         )
+    }
+
+    /// One policy Adam step on (merged) gradients of L_π; returns skipped.
+    pub(crate) fn policy_grads_step(&mut self, grads: GradStore) -> Result<bool> {
+        grads_step(
+            grads,
+            &self.policy_store,
+            &mut self.adam_policy,
+            self.config.grad_clip,
+        )
+    }
+
+    /// The policy's parameters (what its gradients are merged over).
+    pub(crate) fn policy_store(&self) -> &ParamStore {
+        &self.policy_store
     }
 
     /// L_α = −log α · (mean log π + H̄) with log π's mean `mean_log_prob` (no gradient).

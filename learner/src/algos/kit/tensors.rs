@@ -1,6 +1,7 @@
 //! Small tensor helpers every actor-critic update uses: a batch in the networks' dtype, the TD
 //! target, observations in and actions out of the acting interface, one clipped Adam step.
 
+use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor};
 
 use crate::error::{ensure, invalid, Context, Result};
@@ -116,8 +117,7 @@ pub fn write_actions(a: &Tensor, actions: &mut [f32]) -> Result<()> {
     Ok(())
 }
 
-/// Backward of `loss`, optional global-norm clipping on `store`, one Adam step unless the
-/// gradient is non-finite. Returns whether the step was skipped.
+/// Backward of `loss`, then [`grads_step`]. Returns whether the step was skipped.
 pub fn adam_step(
     loss: &Tensor,
     store: &ParamStore,
@@ -125,7 +125,18 @@ pub fn adam_step(
     clip: f64,
     what: &str,
 ) -> Result<bool> {
-    let mut grads = loss.backward().with_ctx(|| format!("backward of {what}"))?;
+    let grads = loss.backward().with_ctx(|| format!("backward of {what}"))?;
+    grads_step(grads, store, adam, clip)
+}
+
+/// Optional global-norm clipping of `grads` on `store`, one Adam step unless the gradient is
+/// non-finite. Returns whether the step was skipped.
+pub fn grads_step(
+    mut grads: GradStore,
+    store: &ParamStore,
+    adam: &mut Adam,
+    clip: f64,
+) -> Result<bool> {
     let norm = if clip > 0.0 {
         clip_grad_norm(&mut grads, store, clip)?
     } else {
