@@ -79,7 +79,7 @@ enum Command {
 fn main() -> std::process::ExitCode {
     gyro_server::util::memory::tune_allocator();
     // candle sizes each matmul's thread team from RAYON_NUM_THREADS. The learners' updates run
-    // their independent parts on threads of their own (see gyro_learner::algos::adjoint), which
+    // their independent parts on a helper thread (gyro_learner::algos::kit::fork), which
     // beats splitting every small matmul across cores (TRQAM 256×3 on 2 cores: 11.6 against
     // 6.4 updates/s, BENCHMARKS.md), so one thread per matmul is the default. Set before any
     // thread exists; the simulator's pools are sized explicitly and are not affected.
