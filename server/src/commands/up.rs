@@ -29,8 +29,9 @@ pub struct UpArgs {
 
 /// The default run: TRQAM on `fl-noisy` data — the budget of `experiments/flow-comparison.json`
 /// (2 000 BC pretraining updates, 3 000 offline, 25 000 batched online steps of 4 environments;
-/// 64×2 networks), which reaches ≈ 95 % success in 7–8 min on one core here (BENCHMARKS.md), with
-/// frequent metrics and evaluations so the dashboard's curves start filling within a minute.
+/// 64×2 networks), whose 20-trial evaluations first reach ≥ 95 % success after ≈ 18 s and which
+/// ends after ≈ 50 s on 2 cores (Zen 5, BENCHMARKS.md), with frequent metrics and evaluations so
+/// the dashboard's curves fill from the first seconds.
 pub fn default_spec() -> RunSpec {
     let settings: BTreeMap<String, String> = [
         ("eval_every", "2500"),
