@@ -13,7 +13,7 @@
 use candle_core::backprop::GradStore;
 use candle_core::Tensor;
 
-use super::{fork, BatchTensors};
+use super::fork;
 use crate::error::{Context, Result};
 use crate::params::ParamStore;
 
@@ -91,28 +91,6 @@ pub fn lane_mean<T>(lanes: &[(usize, T)], value: impl Fn(&T) -> f64) -> f64 {
         .iter()
         .map(|(rows, lane)| *rows as f64 / total as f64 * value(lane))
         .sum()
-}
-
-impl BatchTensors {
-    /// Rows `start..start + len` of every field.
-    pub fn rows(&self, start: usize, len: usize) -> Result<BatchTensors> {
-        let rows = |t: &Tensor, what: &str| {
-            t.narrow(0, start, len)
-                .with_ctx(|| format!("batch {what} rows {start}..{}", start + len))
-        };
-        Ok(BatchTensors {
-            s: rows(&self.s, "observations")?,
-            a: rows(&self.a, "actions")?,
-            r: rows(&self.r, "rewards")?,
-            done: rows(&self.done, "terminals")?,
-            s2: rows(&self.s2, "next observations")?,
-        })
-    }
-
-    /// The number of rows.
-    pub fn row_count(&self) -> Result<usize> {
-        self.s.dim(0).ctx("batch rows")
-    }
 }
 
 #[cfg(test)]

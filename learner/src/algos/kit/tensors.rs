@@ -29,6 +29,29 @@ pub struct BatchTensors {
     pub s2: Tensor,
 }
 
+impl BatchTensors {
+    /// Rows `start..start + len` of every field (views, no copies): one lane's rows
+    /// ([`super::in_lanes`]).
+    pub fn rows(&self, start: usize, len: usize) -> Result<BatchTensors> {
+        let rows = |t: &Tensor, what: &str| {
+            t.narrow(0, start, len)
+                .with_ctx(|| format!("batch {what} rows {start}..{}", start + len))
+        };
+        Ok(BatchTensors {
+            s: rows(&self.s, "observations")?,
+            a: rows(&self.a, "actions")?,
+            r: rows(&self.r, "rewards")?,
+            done: rows(&self.done, "terminals")?,
+            s2: rows(&self.s2, "next observations")?,
+        })
+    }
+
+    /// The number of rows.
+    pub fn row_count(&self) -> Result<usize> {
+        self.s.dim(0).ctx("batch rows")
+    }
+}
+
 /// Checks that a minibatch is non-empty and shaped [B, obs_dim] / [B, act_dim] / [B].
 pub fn check_batch_shapes(batch: &Batch, obs_dim: usize, act_dim: usize) -> Result<()> {
     let b = batch.len();
