@@ -12,9 +12,12 @@
 //! between back-to-back updates.
 //!
 //! One fork at a time uses the helper; a fork that finds it busy (another run's update, or a
-//! fork inside a forked part) runs its parts one after the other, as does every fork where no
-//! helper thread can be made. The results do not depend on which happens, since each part is a
-//! pure function of its inputs.
+//! fork inside a forked part) runs its parts one after the other, as does every fork in a process
+//! that may use one core only (affinity or a cgroup quota: a second thread there would only take
+//! turns with the first, and spinning would steal its turns) or where no helper thread can be
+//! made. A caller whose part ends before the helper has taken its job (the helper's core busy
+//! with another thread, or its vCPU descheduled) takes the job back and runs it itself. The
+//! results do not depend on which happens, since each part is a pure function of its inputs.
 
 use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -30,6 +33,10 @@ use crate::error::{invalid, Result};
 const LINGER: Duration = Duration::from_micros(500);
 /// How long the caller spins for the helper's part before it parks.
 const SPIN: Duration = Duration::from_millis(2);
+/// Polls between looks at the clock, at each yield of the lingering helper: reading the clock
+/// and yielding are system calls or close to them on a VM, and a spinning vCPU that makes them
+/// takes more from its sibling than one that pauses.
+const POLLS_PER_CHECK: u32 = 64;
 
 /// A part handed to the helper: it runs `run` and then wakes `caller`.
 struct Job {
@@ -51,6 +58,10 @@ struct Helper {
 fn helper() -> Option<&'static Helper> {
     static HELPER: OnceLock<Option<&'static Helper>> = OnceLock::new();
     *HELPER.get_or_init(|| {
+        if thread::available_parallelism().map_or(1, |n| n.get()) < 2 {
+            tracing::debug!("one core available: forks run their parts in turn");
+            return None;
+        }
         let (tx, rx) = std::sync::mpsc::channel::<&'static Helper>();
         let spawned = thread::Builder::new()
             .name("gyro-update-helper".into())
@@ -81,8 +92,11 @@ fn helper() -> Option<&'static Helper> {
 /// The helper's loop: run each job as it comes, linger, park.
 fn serve(helper: &'static Helper) {
     let mut idle_since = Instant::now();
+    let mut polls = 0u32;
     loop {
-        if helper.pending.swap(false, Ordering::Acquire) {
+        polls = polls.wrapping_add(1);
+        // A load before the swap: polling reads the line, only a job's arrival writes it.
+        if helper.pending.load(Ordering::Relaxed) && helper.pending.swap(false, Ordering::Acquire) {
             let job = helper
                 .job
                 .lock()
@@ -96,6 +110,8 @@ fn serve(helper: &'static Helper) {
                 caller.unpark();
             }
             idle_since = Instant::now();
+        } else if !polls.is_multiple_of(POLLS_PER_CHECK) {
+            std::hint::spin_loop();
         } else if idle_since.elapsed() < LINGER {
             thread::yield_now();
         } else {
@@ -126,7 +142,7 @@ where
         {
             h
         }
-        _ => return (here(), there()),
+        _ => return in_turn(what, here, there),
     };
     let mut far: Option<thread::Result<Result<B>>> = None;
     {
@@ -134,9 +150,10 @@ where
         let run: Box<dyn FnOnce() + Send + '_> =
             Box::new(move || *slot = Some(catch_unwind(AssertUnwindSafe(there))));
         // SAFETY: the job borrows `far` and what `there` borrows, all of which outlive this call:
-        // the fork does not return or unwind before the helper has run and dropped the job
-        // (`done`, set after `run` is consumed, is awaited below whatever `here` does), and the
-        // job cannot unwind on the helper (it catches its part's panic).
+        // the fork does not return or unwind before the job has run and been dropped, by the
+        // helper or by this thread taking it back (`done`, set after `run` is consumed, is
+        // awaited below whatever `here` does), and the job cannot unwind (it catches its part's
+        // panic).
         let run: Box<dyn FnOnce() + Send + 'static> = unsafe { std::mem::transmute(run) };
         helper.done.store(false, Ordering::Relaxed);
         *helper
@@ -150,9 +167,23 @@ where
         helper.thread.unpark();
     }
     let near = catch_unwind(AssertUnwindSafe(here));
+    // Exactly one of the helper and this thread clears `pending` and so takes the job.
+    if helper.pending.swap(false, Ordering::Acquire) {
+        let job = helper
+            .job
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+            .take();
+        if let Some(Job { run, .. }) = job {
+            run();
+        }
+        helper.done.store(true, Ordering::Release);
+    }
     let started = Instant::now();
+    let mut polls = 0u32;
     while !helper.done.load(Ordering::Acquire) {
-        if started.elapsed() < SPIN {
+        polls = polls.wrapping_add(1);
+        if !polls.is_multiple_of(POLLS_PER_CHECK) || started.elapsed() < SPIN {
             std::hint::spin_loop();
         } else {
             // The helper unparks this thread after `done`; a stale token only costs a loop.
@@ -160,6 +191,26 @@ where
         }
     }
     helper.busy.store(false, Ordering::Release);
+    joined(what, near, far)
+}
+
+/// The fork without the helper, with the same outcome: both parts run (`there` after a panic in
+/// `here` too), a panic in `there` is an error, one in `here` is resumed last.
+fn in_turn<A, B>(
+    what: &str,
+    here: impl FnOnce() -> A,
+    there: impl FnOnce() -> Result<B>,
+) -> (A, Result<B>) {
+    let near = catch_unwind(AssertUnwindSafe(here));
+    let far = catch_unwind(AssertUnwindSafe(there));
+    joined(what, near, Some(far))
+}
+
+fn joined<A, B>(
+    what: &str,
+    near: thread::Result<A>,
+    far: Option<thread::Result<Result<B>>>,
+) -> (A, Result<B>) {
     let near = near.unwrap_or_else(|panic| resume_unwind(panic));
     let far = match far {
         Some(Ok(result)) => result,
@@ -199,6 +250,9 @@ mod tests {
     /// The parts run at the same time on two threads: each waits for the other to start.
     #[test]
     fn the_parts_run_concurrently() {
+        if thread::available_parallelism().map_or(1, |n| n.get()) < 2 {
+            return; // forks run in turn by design
+        }
         let started = AtomicUsize::new(0);
         let meet = || {
             started.fetch_add(1, Ordering::SeqCst);
@@ -241,6 +295,35 @@ mod tests {
         }));
         assert!(caught.is_err());
         assert!(finished.load(Ordering::SeqCst));
+    }
+
+    /// Without the helper the outcome is the same: `there` runs after a panic in `here`, and a
+    /// panic in `there` is an error.
+    #[test]
+    fn in_turn_has_the_forks_outcome() {
+        let finished = AtomicBool::new(false);
+        let caught = catch_unwind(AssertUnwindSafe(|| {
+            in_turn(
+                "the second part",
+                || -> () { panic!("here fails") },
+                || {
+                    finished.store(true, Ordering::SeqCst);
+                    Ok(())
+                },
+            )
+        }));
+        assert!(caught.is_err());
+        assert!(finished.load(Ordering::SeqCst));
+        let (a, b) = in_turn(
+            "the failing part",
+            || 1,
+            || -> Result<()> { panic!("boom") },
+        );
+        assert_eq!(a, 1);
+        assert!(b
+            .unwrap_err()
+            .to_string()
+            .contains("the failing part panicked"));
     }
 
     /// Forks from many threads at once, and forks inside forked parts, all give their results
