@@ -235,11 +235,13 @@ mod tests {
             || Ok(data[500..].iter().sum::<f64>()),
         );
         assert_eq!(a + b.unwrap(), 1000.0);
-        let (a, b) = fork(
-            "the failing part",
-            || 1,
-            || -> Result<()> { panic!("boom") },
-        );
+        a_panic_in_there_is_an_error(fork);
+    }
+
+    type TwoWay = fn(&str, fn() -> i32, fn() -> Result<()>) -> (i32, Result<()>);
+
+    fn a_panic_in_there_is_an_error(two_way: TwoWay) {
+        let (a, b) = two_way("the failing part", || 1, || panic!("boom"));
         assert_eq!(a, 1);
         assert!(b
             .unwrap_err()
@@ -314,16 +316,7 @@ mod tests {
         }));
         assert!(caught.is_err());
         assert!(finished.load(Ordering::SeqCst));
-        let (a, b) = in_turn(
-            "the failing part",
-            || 1,
-            || -> Result<()> { panic!("boom") },
-        );
-        assert_eq!(a, 1);
-        assert!(b
-            .unwrap_err()
-            .to_string()
-            .contains("the failing part panicked"));
+        a_panic_in_there_is_an_error(in_turn);
     }
 
     /// Forks from many threads at once, and forks inside forked parts, all give their results
