@@ -55,6 +55,16 @@ struct Helper {
     done: AtomicBool,
 }
 
+impl Helper {
+    /// The handed-over job, for whichever of the helper and the caller cleared `pending`.
+    fn take_job(&self) -> Option<Job> {
+        self.job
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+            .take()
+    }
+}
+
 fn helper() -> Option<&'static Helper> {
     static HELPER: OnceLock<Option<&'static Helper>> = OnceLock::new();
     *HELPER.get_or_init(|| {
@@ -97,12 +107,7 @@ fn serve(helper: &'static Helper) {
         polls = polls.wrapping_add(1);
         // A load before the swap: polling reads the line, only a job's arrival writes it.
         if helper.pending.load(Ordering::Relaxed) && helper.pending.swap(false, Ordering::Acquire) {
-            let job = helper
-                .job
-                .lock()
-                .unwrap_or_else(|poisoned| poisoned.into_inner())
-                .take();
-            if let Some(Job { run, caller }) = job {
+            if let Some(Job { run, caller }) = helper.take_job() {
                 // `run` catches its part's panic, and is consumed here: nothing of the fork's
                 // frame is touched after `done`.
                 run();
@@ -169,12 +174,7 @@ where
     let near = catch_unwind(AssertUnwindSafe(here));
     // Exactly one of the helper and this thread clears `pending` and so takes the job.
     if helper.pending.swap(false, Ordering::Acquire) {
-        let job = helper
-            .job
-            .lock()
-            .unwrap_or_else(|poisoned| poisoned.into_inner())
-            .take();
-        if let Some(Job { run, .. }) = job {
+        if let Some(Job { run, .. }) = helper.take_job() {
             run();
         }
         helper.done.store(true, Ordering::Release);
