@@ -82,10 +82,7 @@ impl Batch {
 
     /// Rows `start..start + len` (views of the same storage).
     pub fn rows(&self, start: usize, len: usize) -> Result<Batch> {
-        let rows = |t: &Tensor, what: &str| {
-            t.narrow(0, start, len)
-                .with_ctx(|| format!("batch {what} rows {start}..{}", start + len))
-        };
+        let rows = |t: &Tensor, what: &str| batch_rows(t, what, start, len);
         Ok(Batch {
             observations: rows(&self.observations, "observations")?,
             actions: rows(&self.actions, "actions")?,
@@ -326,6 +323,12 @@ impl ReplayBuffer {
         tracing::debug!(path = %path.display(), len, capacity, "replay buffer restored");
         Ok(buffer)
     }
+}
+
+/// Rows `start..start + len` of one field of a batch (a view), its error naming the field.
+pub(crate) fn batch_rows(t: &Tensor, what: &str, start: usize, len: usize) -> Result<Tensor> {
+    t.narrow(0, start, len)
+        .with_ctx(|| format!("batch {what} rows {start}..{}", start + len))
 }
 
 #[cfg(test)]

@@ -33,10 +33,7 @@ impl BatchTensors {
     /// Rows `start..start + len` of every field (views, no copies): one lane's rows
     /// ([`super::in_lanes`]).
     pub fn rows(&self, start: usize, len: usize) -> Result<BatchTensors> {
-        let rows = |t: &Tensor, what: &str| {
-            t.narrow(0, start, len)
-                .with_ctx(|| format!("batch {what} rows {start}..{}", start + len))
-        };
+        let rows = |t: &Tensor, what: &str| crate::replay::batch_rows(t, what, start, len);
         Ok(BatchTensors {
             s: rows(&self.s, "observations")?,
             a: rows(&self.a, "actions")?,
