@@ -135,7 +135,24 @@ impl Plan {
     }
 }
 
-/// `base` with the fields of `overrides` replaced, validated.
+/// Lays `value` over `slot`: an object whose keys all name fields of the object in `slot` is
+/// merged key by key (so `{"reward": {"k": 0.01}}` keeps the reward's other weights); anything
+/// else replaces `slot` whole (a number, a preset name, an enum variant of another shape), and
+/// the configuration's deserialization then says what is wrong with it.
+fn merge_into(slot: &mut Value, value: &Value) {
+    match (slot, value) {
+        (Value::Object(fields), Value::Object(given))
+            if given.keys().all(|k| fields.contains_key(k)) =>
+        {
+            for (k, v) in given {
+                merge_into(fields.get_mut(k).expect("checked by the guard"), v);
+            }
+        }
+        (slot, value) => *slot = value.clone(),
+    }
+}
+
+/// `base` with the fields of `overrides` laid over it ([`merge_into`]), validated.
 fn apply_env(
     base: &EnvConfig,
     overrides: Option<&serde_json::Map<String, Value>>,
@@ -154,7 +171,7 @@ fn apply_env(
                 known.join(", ")
             ));
         }
-        fields.insert(k.clone(), v.clone());
+        merge_into(fields.get_mut(k).expect("checked above"), v);
     }
     let env: EnvConfig = serde_json::from_value(json).map_err(|e| format!("env: {e}"))?;
     env.validate().map_err(|e| format!("env: {e}"))?;
@@ -401,6 +418,36 @@ mod tests {
         .err()
         .unwrap();
         assert!(e.contains("substeps"), "{e}");
+    }
+
+    /// A nested object overrides only the fields it names; a field it does not know, or a value of
+    /// another shape, replaces the whole and is judged by the configuration's own parser.
+    #[test]
+    fn nested_environment_fields_merge() {
+        let env = |json: &str| {
+            plan(&spec(json), &no_files).and_then(|p| p.env_for(&EnvConfig::default()))
+        };
+        let e = env(r#"{"algo":"sac","online_steps":1,"env":{"reward":{"k":0.01},"reset":{"omega_rpm":{"lo":200,"hi":200}}}}"#)
+            .unwrap();
+        let nominal = EnvConfig::default();
+        assert_eq!(e.reward.k, 0.01);
+        assert_eq!(
+            gyro_sim::reward::RewardConfig {
+                k: nominal.reward.k,
+                ..e.reward
+            },
+            nominal.reward
+        );
+        assert_eq!((e.reset.omega_rpm.lo, e.reset.omega_rpm.hi), (200.0, 200.0));
+        assert_eq!(e.reset.theta, nominal.reset.theta);
+        let bad = env(r#"{"algo":"sac","online_steps":1,"env":{"reward":{"kk":0.01}}}"#)
+            .err()
+            .unwrap();
+        assert!(bad.contains("reward") || bad.contains("kind"), "{bad}");
+        let bad = env(r#"{"algo":"sac","online_steps":1,"env":{"reward":{"k":-1}}}"#)
+            .err()
+            .unwrap();
+        assert!(bad.contains('k'), "{bad}");
     }
 
     #[test]
