@@ -135,14 +135,24 @@ pub struct Protocol {
 }
 
 impl Protocol {
+    /// The protocol of evaluating on `env`. The evaluation measures errors and voltages, never
+    /// the reward (spec/gyroscope.md §8), so runs that differ only in their training reward share
+    /// one protocol and one set of classical columns: the reward is set to its default here.
+    fn new(env: &EnvConfig, trials: usize, seed: u64) -> Protocol {
+        Protocol {
+            env: EnvConfig {
+                reward: Default::default(),
+                ..env.clone()
+            },
+            trials,
+            seed,
+        }
+    }
+
     /// Exactly what a run recorded (`run.json`'s `train`): its environment and final trial count,
     /// on the evaluation seed every run's evaluations use.
     pub fn of_train(train: &TrainConfig) -> Protocol {
-        Protocol {
-            env: train.env.clone(),
-            trials: train.final_eval_trials,
-            seed: DEFAULT_EVAL_SEED,
-        }
+        Protocol::new(&train.env, train.final_eval_trials, DEFAULT_EVAL_SEED)
     }
 
     /// What a run's spec plans, as the run resolves it: the dataset's environment (a preset's,
@@ -156,11 +166,11 @@ impl Protocol {
             DataChoice::Preset(preset) => preset.env.clone(),
             DataChoice::File(path) => dataset_env(path)?,
         };
-        Ok(Protocol {
-            env: plan.env_for(&base)?,
-            trials: plan.train.final_eval_trials,
-            seed: DEFAULT_EVAL_SEED,
-        })
+        Ok(Protocol::new(
+            &plan.env_for(&base)?,
+            plan.train.final_eval_trials,
+            DEFAULT_EVAL_SEED,
+        ))
     }
 
     /// The protocol of a run: from its spec, with the trial count its final report states when
@@ -1061,7 +1071,10 @@ mod tests {
         ];
         // Two seeds of a finished method on the nominal model: their reports say 10 trials.
         runs[0].spec = spec(r#"{"algo":"bc","dataset":"fl-noisy","seed":0}"#);
-        runs[1].spec = spec(r#"{"algo":"bc","dataset":"fl-noisy","seed":1}"#);
+        // The second trained on another reward: the evaluation does not see it, so no second
+        // set of classical columns.
+        runs[1].spec =
+            spec(r#"{"algo":"bc","dataset":"fl-noisy","seed":1,"env":{"reward":{"k":0.02}}}"#);
         // A run still training under `report` randomization: its planned final trial count.
         runs[2].spec = spec(
             r#"{"algo":"sac","online_steps":10,"settings":{"final_eval_trials":7},"env":{"randomization":"report"}}"#,
@@ -1124,7 +1137,8 @@ mod tests {
         );
         assert!(header.ends_with(&format!("{} |", REFERENCE_COLUMNS[2])));
         let separator = c.markdown.lines().nth(1).unwrap();
-        assert_eq!(separator.matches("---").count(), 1 + 2 + 6 + 3);
+        // metric, 3 methods (bc, bc on the other reward, sac), 6 classical, 3 reference columns
+        assert_eq!(separator.matches("---").count(), 1 + 3 + 6 + 3);
         assert!(c
             .markdown
             .contains("No classical baselines for: d: no spec recorded."));
