@@ -198,10 +198,22 @@ fn own_config(config: &Value) -> Value {
 impl Entry {
     /// The configuration `settings` give (defaults for what they leave out), validated, as the
     /// JSON a run records; the observation setting is part of it.
+    ///
+    /// Settings that set several fields go first, whatever their order here (a run spec's
+    /// settings are a map, sorted by key): `preset` (every field), then `hidden` and `lr` (both
+    /// networks, every optimizer), then the rest, so that `critic_hidden=256x2` beside
+    /// `hidden=64x2` gives 256-wide critics and `preset=report` keeps `hidden=64x2`.
     pub fn configure(&self, settings: &[(String, String)]) -> Result<Value> {
+        let breadth = |key: &str| match key.trim() {
+            "preset" => 0,
+            "hidden" | "lr" => 1,
+            _ => 2,
+        };
+        let mut settings = settings.to_vec();
+        settings.sort_by_key(|(k, _)| breadth(k));
         let mut observation = Observation::default();
         let mut own = Vec::with_capacity(settings.len());
-        for (k, v) in settings {
+        for (k, v) in &settings {
             if k.trim() == OBSERVATION_KEY {
                 observation = Observation::parse(v.trim())?;
             } else {
@@ -287,6 +299,40 @@ mod tests {
             .iter()
             .map(|(k, v)| (k.to_string(), v.to_string()))
             .collect()
+    }
+
+    /// The broad settings go first in any order: the specific ones are never overwritten.
+    #[test]
+    fn specific_settings_win_over_broad_ones_in_any_order() {
+        let sac = lookup("sac").unwrap();
+        let td3 = lookup("td3").unwrap();
+        for pairs in [
+            [("critic_hidden", "256x2"), ("hidden", "64x2")],
+            [("hidden", "64x2"), ("critic_hidden", "256x2")],
+        ] {
+            let c = sac.configure(&settings(&pairs)).unwrap();
+            assert_eq!(
+                c["critic_hidden"],
+                serde_json::json!([256, 256]),
+                "{pairs:?}"
+            );
+            assert_eq!(c["actor_hidden"], serde_json::json!([64, 64]), "{pairs:?}");
+        }
+        for pairs in [
+            [("hidden", "64x2"), ("preset", "report"), ("lr", "0.002")],
+            [("preset", "report"), ("lr", "0.002"), ("hidden", "64x2")],
+        ] {
+            let c = td3.configure(&settings(&pairs)).unwrap();
+            assert_eq!(c["actor_hidden"], serde_json::json!([64, 64]), "{pairs:?}");
+            assert_eq!(c["actor_lr"], serde_json::json!(0.002), "{pairs:?}");
+            let report = td3.configure(&settings(&[("preset", "report")])).unwrap();
+            assert_eq!(c["discount"], report["discount"], "the preset applied");
+        }
+        let c = sac
+            .configure(&settings(&[("lr", "0.001"), ("actor_lr", "0.0001")]))
+            .unwrap();
+        assert_eq!(c["critic_lr"], serde_json::json!(0.001));
+        assert_eq!(c["actor_lr"], serde_json::json!(0.0001));
     }
 
     #[test]
