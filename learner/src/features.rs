@@ -11,6 +11,12 @@
 //!
 //! `[cos e_θ, sin e_θ, θ̇, cos φ, sin φ, φ̇, cos e_φ, sin e_φ, ω]`, still 9-D and in [−1, 1].
 //!
+//! [`Observation::FineErrors`] magnifies small errors on top of that: each error's sine s becomes
+//! g(s) = (s + tanh(s / [`FINE_ERROR_SCALE`])) / 2, odd and strictly increasing (so still
+//! lossless, and still in [−1, 1]) with slope ≈ 50 at zero and ½ beyond a few hundredths of a
+//! radian. A network (critic and actor alike) then resolves a 10⁻³ rad error as a 0.05 change of
+//! its input instead of 0.001, without first growing its input weights fifty-fold.
+//!
 //! [`Encoded`] wraps any [`Algorithm`] so that every observation it receives — minibatches,
 //! acting, evaluation, remote actors — is encoded first, while the replay buffer, datasets and
 //! the wire keep the simulator's observation (the environment stays as the spec defines it; the
@@ -28,6 +34,15 @@ use crate::export::ExportedPolicy;
 use crate::replay::Batch;
 use crate::rng::RunRng;
 
+/// The error scale of [`Observation::FineErrors`] [rad]: below it the feature is steep.
+pub const FINE_ERROR_SCALE: f64 = 0.01;
+
+/// g(s) = (s + tanh(s / [`FINE_ERROR_SCALE`])) / 2, the fine errors' magnification of a sine.
+#[inline]
+pub fn fine_error(sin_e: f64) -> f64 {
+    0.5 * (sin_e + (sin_e / FINE_ERROR_SCALE).tanh())
+}
+
 /// Which features an agent's networks see.
 ///
 /// The default is [`Observation::Errors`]: on the gyroscope it is the difference between not
@@ -41,15 +56,19 @@ pub enum Observation {
     /// The tracking errors' cosines and sines in place of the angles' and the references.
     #[default]
     Errors,
+    /// [`Observation::Errors`] with each error's sine magnified near zero by [`fine_error`].
+    #[serde(rename = "fine-errors")]
+    FineErrors,
 }
 
 impl Observation {
-    pub const NAMES: &'static str = "raw, errors";
+    pub const NAMES: &'static str = "raw, errors, fine-errors";
 
     pub fn parse(value: &str) -> Result<Observation> {
         match value {
             "raw" => Ok(Observation::Raw),
             "errors" => Ok(Observation::Errors),
+            "fine-errors" => Ok(Observation::FineErrors),
             other => Err(invalid(format!(
                 "observation `{other}` is not one of {}",
                 Observation::NAMES
@@ -61,6 +80,7 @@ impl Observation {
         match self {
             Observation::Raw => "raw",
             Observation::Errors => "errors",
+            Observation::FineErrors => "fine-errors",
         }
     }
 
@@ -82,9 +102,17 @@ impl Observation {
             let (sin_pr, cos_pr) = (std::f64::consts::PI * row[7] as f64).sin_cos();
             // cos(x − r) = cos x cos r + sin x sin r;  sin(x − r) = sin x cos r − cos x sin r.
             row[0] = (cos_t * cos_tr + sin_t * sin_tr) as f32;
-            row[1] = (sin_t * cos_tr - cos_t * sin_tr) as f32;
             row[6] = (cos_p * cos_pr + sin_p * sin_pr) as f32;
-            row[7] = (sin_p * cos_pr - cos_p * sin_pr) as f32;
+            let (sin_et, sin_ep) = (
+                sin_t * cos_tr - cos_t * sin_tr,
+                sin_p * cos_pr - cos_p * sin_pr,
+            );
+            let (sin_et, sin_ep) = match self {
+                Observation::FineErrors => (fine_error(sin_et), fine_error(sin_ep)),
+                _ => (sin_et, sin_ep),
+            };
+            row[1] = sin_et as f32;
+            row[7] = sin_ep as f32;
         }
         Ok(())
     }
@@ -248,6 +276,77 @@ mod tests {
         }
     }
 
+    /// g⁻¹ by bisection: g is strictly increasing on [−1, 1].
+    fn unfine(g: f64) -> f64 {
+        let (mut lo, mut hi) = (-1.0f64, 1.0f64);
+        for _ in 0..200 {
+            let mid = 0.5 * (lo + hi);
+            if fine_error(mid) < g {
+                lo = mid
+            } else {
+                hi = mid
+            }
+        }
+        0.5 * (lo + hi)
+    }
+
+    #[test]
+    fn the_fine_magnification_is_odd_increasing_bounded_and_steep_at_zero() {
+        let xs: Vec<f64> = (-2000..=2000).map(|i| i as f64 / 2000.0).collect();
+        for w in xs.windows(2) {
+            assert!(
+                fine_error(w[1]) > fine_error(w[0]),
+                "not increasing at {}",
+                w[0]
+            );
+        }
+        for &x in &xs {
+            assert_eq!(fine_error(-x), -fine_error(x));
+            assert!(fine_error(x).abs() <= 1.0);
+        }
+        // The slope, by central differences, against the closed form (1 + 1/scale) / 2 at zero
+        // and ≈ ½ far from it.
+        let slope = |x: f64| (fine_error(x + 1e-7) - fine_error(x - 1e-7)) / 2e-7;
+        let at_zero = 0.5 * (1.0 + 1.0 / FINE_ERROR_SCALE);
+        assert!(
+            (slope(0.0) - at_zero).abs() < 1e-4 * at_zero,
+            "{}",
+            slope(0.0)
+        );
+        assert!((slope(0.2) - 0.5).abs() < 1e-6, "{}", slope(0.2));
+        // A 10⁻³ rad error moves the feature by ≈ 0.05 (vs 0.001 for the plain sine).
+        assert!(
+            (fine_error(1e-3) - 0.0502).abs() < 2e-4,
+            "{}",
+            fine_error(1e-3)
+        );
+    }
+
+    #[test]
+    fn fine_errors_lose_nothing_and_leave_the_rest_alone() {
+        let cases = [
+            (0.3, -0.2, 0.1, 0.4),
+            (3.0, 2.9, -3.0, -2.9),
+            (-1.0, 0.5, -1.0, 0.5),
+            (12.0, -7.5, 2.0, 3.1),
+            (0.0012, -0.0007, 0.0, 0.0), // the precision the feature is for
+        ];
+        for (t, p, tr, pr) in cases {
+            let mut plain = raw(t, p, tr, pr);
+            Observation::Errors.encode_in_place(&mut plain).unwrap();
+            let mut fine = raw(t, p, tr, pr);
+            Observation::FineErrors.encode_in_place(&mut fine).unwrap();
+            for i in [0, 2, 3, 4, 5, 6, 8] {
+                assert_eq!(fine[i], plain[i], "column {i}");
+            }
+            for (c, s, e) in [(0, 1, wrap(t - tr)), (6, 7, wrap(p - pr))] {
+                let back = unfine(fine[s] as f64).atan2(fine[c] as f64);
+                // f32 rounding of g, divided by g's slope (≥ ½), plus the cosine's rounding.
+                assert!((back - e).abs() < 2e-6, "{back} vs {e}");
+            }
+        }
+    }
+
     #[test]
     fn raw_is_the_identity_and_the_tensor_path_matches_the_slice_path() {
         let rows: Vec<f32> = [raw(0.3, -0.2, 0.1, 0.4), raw(3.0, 2.9, -3.0, -2.9)]
@@ -257,11 +356,15 @@ mod tests {
         Observation::Raw.encode_in_place(&mut same).unwrap();
         assert_eq!(same, rows);
 
-        let mut encoded = rows.clone();
-        Observation::Errors.encode_in_place(&mut encoded).unwrap();
         let t = Tensor::from_slice(&rows, (2, OBS_DIM), &Device::Cpu).unwrap();
-        for dtype in [DType::F32, DType::F64] {
-            let e = Observation::Errors
+        for (observation, dtype) in [
+            (Observation::Errors, DType::F32),
+            (Observation::Errors, DType::F64),
+            (Observation::FineErrors, DType::F32),
+        ] {
+            let mut encoded = rows.clone();
+            observation.encode_in_place(&mut encoded).unwrap();
+            let e = observation
                 .encode_tensor(&t.to_dtype(dtype).unwrap())
                 .unwrap();
             assert_eq!(e.dtype(), dtype);
@@ -321,6 +424,15 @@ mod tests {
     fn bad_input_is_an_error() {
         assert!(Observation::parse("angles").is_err());
         assert_eq!(Observation::parse("errors").unwrap(), Observation::Errors);
+        for o in [
+            Observation::Raw,
+            Observation::Errors,
+            Observation::FineErrors,
+        ] {
+            assert_eq!(Observation::parse(o.name()).unwrap(), o);
+            let json = serde_json::to_value(o).unwrap();
+            assert_eq!(json, serde_json::Value::from(o.name()));
+        }
         let mut ragged = vec![0.0f32; OBS_DIM + 1];
         assert!(Observation::Errors.encode_in_place(&mut ragged).is_err());
     }

@@ -38,7 +38,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{gelu_constants, Dense, ExportedPolicy, Head, Network, PolicyGraph, SplitFlow};
 use crate::error::{invalid, Result};
-use crate::features::Observation;
+use crate::features::{Observation, FINE_ERROR_SCALE};
 use crate::nn::{Activation, LAYER_NORM_EPS};
 
 /// The ONNX operator set: supported by onnxruntime ≥ 1.12 and by tract.
@@ -370,7 +370,8 @@ impl Builder {
     fn features(&mut self, obs: &str, observation: Observation) -> String {
         match observation {
             Observation::Raw => obs.to_string(),
-            Observation::Errors => {
+            Observation::Errors | Observation::FineErrors => {
+                let fine = observation == Observation::FineErrors;
                 let to_double = vec![attr_int("to", DataType::DOUBLE as i64)];
                 let o = self.op("Cast", &[obs], to_double, "obs64");
                 let col = |g: &mut Builder, i: i64| g.slice(&o, 1, i, i + 1);
@@ -389,7 +390,25 @@ impl Builder {
                     let sin_e = g.op("Sub", &[&c, &d], vec![], "sub");
                     let pair = g.op("Concat", &[&cos_e, &sin_e], vec![attr_int("axis", 1)], "e");
                     let to_float = vec![attr_int("to", DataType::FLOAT as i64)];
-                    g.op("Cast", &[&pair], to_float, "e32")
+                    let pair = g.op("Cast", &[&pair], to_float, "e32");
+                    if !fine {
+                        return pair;
+                    }
+                    // g(s) = (s + tanh(s / scale)) / 2 in float: every runtime has float Tanh.
+                    let cos_e = g.slice(&pair, 1, 0, 1);
+                    let sin_e = g.slice(&pair, 1, 1, 2);
+                    let scale = g.scalar(FINE_ERROR_SCALE as f32);
+                    let scaled = g.op("Div", &[&sin_e, &scale], vec![], "div");
+                    let tanh = g.op("Tanh", &[&scaled], vec![], "tanh");
+                    let sum = g.add(&sin_e, &tanh);
+                    let half = g.scalar(0.5);
+                    let fine_sin = g.mul(&sum, &half);
+                    g.op(
+                        "Concat",
+                        &[&cos_e, &fine_sin],
+                        vec![attr_int("axis", 1)],
+                        "fine",
+                    )
                 };
                 let e_theta = errors(self, &cos_t, &sin_t, 6);
                 let e_phi = errors(self, &cos_p, &sin_p, 7);

@@ -256,6 +256,9 @@ pub fn onnx_for_algorithm(
         crate::features::Observation::Errors => {
             "`errors`, computed inside the graph: columns 0, 1 become cos/sin of e_θ = θ − π·o₆, columns 6, 7 cos/sin of e_φ = φ − π·o₇ (in double precision, then float)"
         }
+        crate::features::Observation::FineErrors => {
+            "`fine-errors`, computed inside the graph: columns 0, 1 become cos e_θ and g(sin e_θ) for e_θ = θ − π·o₆, columns 6, 7 cos e_φ and g(sin e_φ) for e_φ = φ − π·o₇, with g(s) = (s + tanh(s / 0.01)) / 2 (errors in double precision, then float)"
+        }
     };
     let noise_text = noise_dim.map(|_| {
         let what = match policy.graph {

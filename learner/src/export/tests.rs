@@ -376,6 +376,9 @@ fn every_registry_algorithm_exports_and_tract_computes_its_policy() {
             cases.push((entry.name, "raw", &[]));
         }
     }
+    // The magnified errors, in a one-step and in a flow policy
+    cases.push(("sac", "fine-errors", &[]));
+    cases.push(("trqam", "fine-errors", &[]));
     // LayerNorm in a flow policy's velocity network
     cases.push(("trqam", "errors", &[("flow_layer_norm", "true")]));
     let mut table = vec![];
