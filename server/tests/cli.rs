@@ -165,7 +165,7 @@ fn eval_runs_every_classical_controller_by_name() {
 }
 
 #[test]
-fn baselines_evaluates_every_classical_controller_under_three_conditions() {
+fn baselines_evaluates_every_classical_controller_under_every_condition() {
     let v = stdout_json(&gyro(&["baselines", "--trials", "20", "--json"]));
     assert_eq!(v["trials"], 20);
     assert_eq!(v["seed"], gyro_sim::eval::DEFAULT_EVAL_SEED);
@@ -180,7 +180,13 @@ fn baselines_evaluates_every_classical_controller_under_three_conditions() {
         })
         .collect();
     let mut want = vec![];
-    for condition in ["nominal", "report", "original-code"] {
+    for condition in [
+        "nominal",
+        "report",
+        "original-code",
+        "varying-disk",
+        "inertia-1.5",
+    ] {
         for controller in ["fl", "pid", "fl-i"] {
             want.push((controller, condition));
         }
@@ -204,8 +210,10 @@ fn baselines_evaluates_every_classical_controller_under_three_conditions() {
     let table = gyro(&["baselines", "--trials", "5"]);
     assert_ok(&table);
     let text = String::from_utf8(table.stdout).unwrap();
-    assert_eq!(text.lines().filter(|l| l.starts_with("| fl")).count(), 6);
+    // fl and fl-i under five conditions
+    assert_eq!(text.lines().filter(|l| l.starts_with("| fl")).count(), 10);
     assert!(text.contains("| pid | original-code |"), "{text}");
+    assert!(text.contains("| fl-i | inertia-1.5 |"), "{text}");
 }
 
 #[test]
@@ -471,6 +479,60 @@ fn train_online_from_scratch_under_randomization_records_it_and_env_steps() {
         [(10, 34.0), (20, 54.0), (30, 74.0), (33, 80.0)],
         "{metrics}"
     );
+    // Its card: the controller and every classical one under every reported condition.
+    let models = dir.path().join("models");
+    let card = stdout_json(&gyro(&[
+        "card",
+        "--checkpoint",
+        out_dir.to_str().unwrap(),
+        "--name",
+        "tiny",
+        "--which",
+        "latest",
+        "--trials",
+        "3",
+        "--out",
+        models.to_str().unwrap(),
+        "--json",
+    ]));
+    assert_eq!(card["trained_on"], "report");
+    let rows: Vec<(String, String)> = card["evaluation"]["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| {
+            (
+                r["controller"].as_str().unwrap().to_string(),
+                r["condition"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect();
+    let mut want = vec![];
+    for condition in [
+        "nominal",
+        "report",
+        "original-code",
+        "varying-disk",
+        "inertia-1.5",
+    ] {
+        for controller in ["tiny", "fl", "pid", "fl-i"] {
+            want.push((controller.to_string(), condition.to_string()));
+        }
+    }
+    assert_eq!(rows, want);
+    let md = std::fs::read_to_string(models.join("tiny.md")).unwrap();
+    for heading in [
+        "### Nominal model",
+        "### `report` randomization",
+        "### Varying disk speed (nominal model, ω = 200 ± 50 RPM at 0.5 Hz)",
+        "### Inertias ×1.5",
+    ] {
+        assert!(md.contains(heading), "{heading} in {md}");
+    }
+    for ext in ["onnx", "json", "step.svg"] {
+        assert!(models.join(format!("tiny.{ext}")).is_file(), "{ext}");
+    }
+
     let mut bad = common.to_vec();
     bad.extend(["--randomization", "wobbly"]);
     let out = gyro(&bad);

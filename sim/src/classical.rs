@@ -35,7 +35,7 @@
 //!    [`TUNING_GRID`]: σ = 1, 1.5, …, 12 s⁻¹ on each axis) evaluates every pair with the
 //!    evaluation protocol — 200 trials, the spec's default reset ranges — on the **tuning seed**
 //!    [`TUNING_SEED`], never the evaluation seed [`crate::eval::DEFAULT_EVAL_SEED`], under the three
-//!    conditions the baselines are reported on (nominal, `report` and `original-code`
+//!    training conditions the baselines are reported on (nominal, `report` and `original-code`
 //!    randomization).
 //! 3. Objective: the mean success rate over the three conditions; ties (to 1e-9) go to the lower
 //!    mean MAE (mean of θ's and φ's, over the three conditions). The defaults
@@ -45,7 +45,7 @@
 use serde::Serialize;
 
 use crate::batch::{wrap_angle, TrueState, ACT_DIM};
-use crate::config::{EnvConfig, Randomization};
+use crate::config::{DiskVariation, EnvConfig, Randomization, Range};
 use crate::eval::{evaluate, EvalOptions, EvalReport, DEFAULT_BOUND};
 use crate::params::{PhysParams, CONTROL_PERIOD, K_PHI, K_THETA, MAX_VOLTAGE};
 use crate::policy::{
@@ -328,15 +328,32 @@ impl Policy for FlIntegral {
 }
 
 /// A condition the baselines are reported under: the spec's default environment with one
-/// randomization preset.
+/// randomization preset, or (beyond the training distributions) a disk speed that varies or
+/// heavier gimbals.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Condition {
-    /// `nominal`, `report` or `original-code`.
+    /// `nominal`, `report`, `original-code`, `varying-disk` or `inertia-1.5`.
     pub name: &'static str,
+    /// The condition on the spec's default environment.
     pub env: EnvConfig,
 }
 
-/// Nominal model, `report` and `original-code` randomization (spec §5), in that order.
+impl Condition {
+    /// The condition on another environment (a run's own friction, substeps, reward): `base`
+    /// with the fields a condition sets (randomization, inertia scale, disk variation and the
+    /// disk-speed reset range) taken from [`Condition::env`].
+    pub fn on(&self, base: &EnvConfig) -> EnvConfig {
+        let mut env = base.clone();
+        env.randomization = self.env.randomization;
+        env.inertia_scale = self.env.inertia_scale;
+        env.disk_variation = self.env.disk_variation;
+        env.reset.omega_rpm = self.env.reset.omega_rpm;
+        env
+    }
+}
+
+/// Nominal model, `report` and `original-code` randomization (spec §5), in that order: the
+/// distributions controllers train on, and what [`tune`] tunes the classical gains for.
 pub fn conditions() -> Vec<Condition> {
     [
         ("nominal", Randomization::None),
@@ -352,6 +369,48 @@ pub fn conditions() -> Vec<Condition> {
         },
     })
     .collect()
+}
+
+/// The disk speed of [`beyond_training`]'s `varying-disk`: ω(t) = 200 RPM + 50 RPM·sin(2π·0.5 Hz·t),
+/// the fast end of the report's adaptability test (spec §5).
+pub const VARYING_DISK: (f64, DiskVariation) = (
+    200.0,
+    DiskVariation {
+        amplitude_rpm: 50.0,
+        frequency_hz: 0.5,
+    },
+);
+
+/// Conditions beyond the training distributions, on the nominal model otherwise: `varying-disk`
+/// ([`VARYING_DISK`], every trial at 200 RPM on average) and `inertia-1.5` (every inertia ×1.5).
+pub fn beyond_training() -> Vec<Condition> {
+    let (omega, variation) = VARYING_DISK;
+    let mut disk = EnvConfig {
+        disk_variation: Some(variation),
+        ..EnvConfig::default()
+    };
+    disk.reset.omega_rpm = Range {
+        lo: omega,
+        hi: omega,
+    };
+    vec![
+        Condition {
+            name: "varying-disk",
+            env: disk,
+        },
+        Condition {
+            name: "inertia-1.5",
+            env: EnvConfig {
+                inertia_scale: 1.5,
+                ..EnvConfig::default()
+            },
+        },
+    ]
+}
+
+/// What the tables report: [`conditions`], then [`beyond_training`].
+pub fn reported_conditions() -> Vec<Condition> {
+    conditions().into_iter().chain(beyond_training()).collect()
 }
 
 /// One classical controller's evaluation.
@@ -563,6 +622,40 @@ mod tests {
     fn triple_pole_step(sigma: f64, t: f64) -> f64 {
         let x = sigma * t;
         1.0 - (-x).exp() * (1.0 + x - x * x)
+    }
+
+    #[test]
+    fn conditions_apply_to_any_environment_and_validate() {
+        let names: Vec<&str> = reported_conditions().iter().map(|c| c.name).collect();
+        assert_eq!(
+            names,
+            [
+                "nominal",
+                "report",
+                "original-code",
+                "varying-disk",
+                "inertia-1.5"
+            ]
+        );
+        let mut base = EnvConfig::default();
+        base.substeps = 8;
+        base.reward.k = 0.02;
+        for c in reported_conditions() {
+            c.env.validate().unwrap();
+            assert_eq!(c.on(&EnvConfig::default()), c.env, "{}", c.name);
+            let on = c.on(&base);
+            assert_eq!((on.substeps, on.reward.k), (8, 0.02), "{}", c.name);
+            assert_eq!(on.randomization, c.env.randomization);
+        }
+        let disk = &beyond_training()[0].env;
+        assert_eq!(
+            disk.reset.omega_rpm,
+            Range {
+                lo: 200.0,
+                hi: 200.0
+            }
+        );
+        assert_eq!(disk.disk_variation.unwrap().amplitude_rpm, 50.0);
     }
 
     #[test]

@@ -1,6 +1,8 @@
 //! `baselines`: every classical controller of the registry ([`gyro_sim::classical`]: fl, pid,
 //! fl-i) on the evaluation protocol under the nominal model, `report` and `original-code`
-//! randomization — the anchors the learned controllers are held against — as one table or JSON;
+//! randomization, and beyond them a varying disk speed and heavier gimbals
+//! ([`classical::reported_conditions`]) — the anchors the learned controllers are held
+//! against — as one table or JSON;
 //! with `--tune`, the reproducible gain search that chose the defaults.
 
 use clap::Args;
@@ -50,7 +52,7 @@ pub fn run(args: BaselinesArgs) -> anyhow::Result<()> {
     }
     let seed = args.seed.unwrap_or(DEFAULT_EVAL_SEED);
     let mut results = Vec::new();
-    for condition in classical::conditions() {
+    for condition in classical::reported_conditions() {
         for r in classical::evaluate_all(&condition.env, args.trials, seed, args.threads)? {
             results.push(Row {
                 controller: r.controller,

@@ -4,8 +4,9 @@
 //!
 //! The card evaluates the selected checkpoint's native policy (the ONNX file computes the same
 //! actions to ≤ 1e-5, checked at export on the embedded test vectors and in the learner's tract
-//! tests) on the nominal model and under the `report` and `original-code` randomizations, with
-//! the evaluation protocol's defaults (200 trials, seed `0x5EED_E7A1`, ±0.05 rad), and every
+//! tests) under every condition of [`classical::reported_conditions`] (the nominal model, the
+//! `report` and `original-code` randomizations, a varying disk speed, inertias ×1.5) on the
+//! run's own environment otherwise, with the evaluation protocol's defaults (200 trials, seed `0x5EED_E7A1`, ±0.05 rad), and every
 //! classical controller of [`gyro_sim::classical`] on the same trials.
 
 use std::path::{Path, PathBuf};
@@ -16,9 +17,8 @@ use gyro_learner::algo::AlgoPolicy;
 use gyro_learner::export::{onnx_for_run, ExportOptions};
 use gyro_learner::run::checkpoints::{self, Which};
 use gyro_learner::run::read_metrics;
-use gyro_sim::config::Randomization;
 use gyro_sim::eval::{evaluate, EvalOptions, DEFAULT_BOUND, DEFAULT_EVAL_SEED, DEFAULT_TRIALS};
-use gyro_sim::{classical, EnvConfig, EvalReport, Policy, Scenario};
+use gyro_sim::{classical, EvalReport, Policy, Scenario};
 use serde::Serialize;
 use serde_json::{json, Value};
 
@@ -48,17 +48,13 @@ pub struct CardArgs {
     pub json: bool,
 }
 
-/// The environments every card evaluates on.
-const ENVIRONMENTS: [Randomization; 3] = [
-    Randomization::None,
-    Randomization::Report,
-    Randomization::OriginalCode,
-];
-
 /// One controller's results on one environment, as the card's tables show them.
 #[derive(Serialize)]
 struct Row {
     controller: String,
+    /// The condition's name ([`classical::reported_conditions`]).
+    condition: &'static str,
+    /// Its randomization preset.
     randomization: &'static str,
     report: EvalReport,
 }
@@ -78,14 +74,10 @@ pub fn run(args: CardArgs) -> anyhow::Result<()> {
     let export = onnx_for_run(dir, args.which, &ExportOptions::default())
         .with_context(|| format!("exporting {}", dir.display()))?;
     let label = run.label();
-    // The run's own environment (friction, substeps, …) under each randomization.
+    // The run's own environment (friction, substeps, …) under each condition.
     let base_env = run.train.env.clone();
-    let env_for = |r: Randomization| EnvConfig {
-        randomization: r,
-        ..base_env.clone()
-    };
-    let options = |r: Randomization| EvalOptions {
-        env: env_for(r),
+    let options = |c: &classical::Condition| EvalOptions {
+        env: c.on(&base_env),
         trials: args.trials,
         seed: DEFAULT_EVAL_SEED,
         bound: DEFAULT_BOUND,
@@ -93,26 +85,29 @@ pub fn run(args: CardArgs) -> anyhow::Result<()> {
     };
 
     let mut rows = Vec::new();
-    for r in ENVIRONMENTS {
+    for c in classical::reported_conditions() {
+        let randomization = c.env.randomization.name();
         let mut policy = AlgoPolicy {
             algo: algo.as_mut(),
             rng: gyro_learner::rng::seeded(DEFAULT_EVAL_SEED ^ 0xE7A1),
             label: label.clone(),
         };
-        let report = evaluate(&mut policy, &options(r))
-            .with_context(|| format!("evaluating {label} under {}", r.name()))?;
+        let report = evaluate(&mut policy, &options(&c))
+            .with_context(|| format!("evaluating {label} under {}", c.name))?;
         rows.push(Row {
             controller: name.to_string(),
-            randomization: r.name(),
+            condition: c.name,
+            randomization,
             report,
         });
         for baseline in classical::names() {
             let mut controller = classical::by_name(baseline)?;
-            let report = evaluate(controller.as_mut(), &options(r))
-                .with_context(|| format!("evaluating {baseline} under {}", r.name()))?;
+            let report = evaluate(controller.as_mut(), &options(&c))
+                .with_context(|| format!("evaluating {baseline} under {}", c.name))?;
             rows.push(Row {
                 controller: baseline.to_string(),
-                randomization: r.name(),
+                condition: c.name,
+                randomization,
                 report,
             });
         }
@@ -189,7 +184,7 @@ pub fn run(args: CardArgs) -> anyhow::Result<()> {
         let ours: Vec<String> = rows
             .iter()
             .filter(|r| r.controller == name)
-            .map(|r| format!("{} {:.1} %", r.randomization, 100.0 * r.report.success_rate))
+            .map(|r| format!("{} {:.1} %", r.condition, 100.0 * r.report.success_rate))
             .collect();
         println!(
             "wrote {}.{{onnx,json,md,step.svg}} in {} — {label}, {} updates ({}); success {}",
@@ -241,6 +236,20 @@ fn training_of(dir: &Path) -> (Option<u64>, Option<f64>) {
 
 fn cell(v: Option<f64>, digits: usize) -> String {
     v.map_or("—".into(), |x| format!("{x:.digits$}"))
+}
+
+/// A condition as the card's headings name it.
+fn condition_heading(name: &str) -> String {
+    let (omega, disk) = classical::VARYING_DISK;
+    match name {
+        "nominal" => "Nominal model".to_string(),
+        "varying-disk" => format!(
+            "Varying disk speed (nominal model, ω = {omega} ± {} RPM at {} Hz)",
+            disk.amplitude_rpm, disk.frequency_hz
+        ),
+        "inertia-1.5" => "Inertias ×1.5 (nominal model otherwise)".to_string(),
+        other => format!("`{other}` randomization"),
+    }
 }
 
 /// The card as Markdown: what it is, how to reproduce and use it, and the tables.
@@ -310,15 +319,12 @@ fn markdown(card: &Value, rows: &[Row]) -> String {
         DEFAULT_EVAL_SEED,
         DEFAULT_BOUND
     ));
-    for r in ENVIRONMENTS {
+    for c in classical::reported_conditions() {
         md.push_str(&format!(
             "### {}\n\n| controller | success % | MAE [rad] | MSSE [rad] | settling [s] | control variation [V/step] | control magnitude [V] |\n|---|---:|---:|---:|---:|---:|---:|\n",
-            match r {
-                Randomization::None => "Nominal model".to_string(),
-                other => format!("`{}` randomization", other.name()),
-            }
+            condition_heading(c.name)
         ));
-        for row in rows.iter().filter(|x| x.randomization == r.name()) {
+        for row in rows.iter().filter(|x| x.condition == c.name) {
             let (t, p) = (&row.report.theta, &row.report.phi);
             let strong = if row.controller == name { "**" } else { "" };
             md.push_str(&format!(
@@ -342,10 +348,7 @@ fn markdown(card: &Value, rows: &[Row]) -> String {
     for row in rows.iter().filter(|x| x.controller == name) {
         md.push_str(&row.report.to_table(&format!(
             "### {name}, spec §9 table — {}",
-            match row.randomization {
-                "none" => "nominal model",
-                other => other,
-            }
+            condition_heading(row.condition)
         )));
         md.push('\n');
     }
