@@ -637,8 +637,10 @@ mod tests {
                 "inertia-1.5"
             ]
         );
-        let mut base = EnvConfig::default();
-        base.substeps = 8;
+        let mut base = EnvConfig {
+            substeps: 8,
+            ..EnvConfig::default()
+        };
         base.reward.k = 0.02;
         for c in reported_conditions() {
             c.env.validate().unwrap();
