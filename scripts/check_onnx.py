@@ -5,7 +5,9 @@ For every algorithm of the registry: train a tiny run with `gyro-server train`, 
 `gyro-server export`, run the file in onnxruntime and compare its actions with the native
 policy's (`gyro-server act`) on random valid observations, on the file's embedded test vectors,
 and — for the flow policies and FQL — with random noise fed to the optional `noise` input and to
-a file exported with `--noise required`. Prints a table of max |Δaction| and exits 1 when any
+a file exported with `--noise required`. An entry ALGO:FEATURES trains with
+`observation=FEATURES` (the default list adds `sac:fine-errors` and `trqam:fine-errors`, whose
+graphs compute the magnified errors themselves). Prints a table of max |Δaction| and exits 1 when any
 exceeds the tolerance (1e-5) or anything fails.
 
     python3 -m pip install onnxruntime numpy
@@ -23,7 +25,8 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-ALGORITHMS = ["bc", "qam", "trqam", "fql", "sac", "td3", "parpi", "td3bc"]
+ALGORITHMS = ["bc", "qam", "trqam", "fql", "sac", "td3", "parpi", "td3bc", "sac:fine-errors",
+              "trqam:fine-errors"]
 # Small networks and a short offline phase: the check is about the export, not the learning.
 TRAIN_SETTINGS = [
     "batch_size=32",
@@ -88,9 +91,12 @@ def max_diff(a, b):
     return float(np.max(np.abs(a.astype(np.float64) - b.astype(np.float64))))
 
 
-def check(binary, work, algo, rng, hidden, updates):
-    run_dir = work / algo
+def check(binary, work, entry, rng, hidden, updates):
+    algo, _, features = entry.partition(":")
+    run_dir = work / entry.replace(":", "-")
     settings = [*TRAIN_SETTINGS, f"hidden={hidden}"]
+    if features:
+        settings.append(f"observation={features}")
     if algo in SEPARATE_CRITIC:
         settings.append("critic_hidden=16x2")
     if algo in PRETRAINED:
@@ -102,8 +108,9 @@ def check(binary, work, algo, rng, hidden, updates):
     session = session_of(model)
     meta = session.get_modelmeta().custom_metadata_map
     assert meta["gyro.algorithm"] == algo, meta["gyro.algorithm"]
+    assert meta["gyro.observation_features"] == (features or "errors"), meta
     inputs = [i.name for i in session.get_inputs()]
-    row = {"algo": algo, "updates": summary["updates"], "size": summary["size"]}
+    row = {"algo": entry, "updates": summary["updates"], "size": summary["size"]}
 
     obs = observations(rng, 1000)
     row["random"] = max_diff(onnx_actions(session, obs), native(binary, run_dir, obs))

@@ -19,7 +19,7 @@
 //! | `gyro.evaluation` | the evaluation protocol's results for this checkpoint (JSON, see [`evaluation_of`]), `null` when none was recorded |
 //! | `gyro.policy` | one line: the computation and the network |
 //! | `gyro.observation` | the input's layout and the feature encoding done inside the graph |
-//! | `gyro.observation_features` | `raw` or `errors` |
+//! | `gyro.observation_features` | `raw`, `errors` or `fine-errors` |
 //! | `gyro.action` | the output's layout: normalized voltages, volts = 10·action |
 //! | `gyro.noise` | the `noise` input's meaning and default (absent for policies without one) |
 //! | `gyro.test_vectors` | JSON `{observations, actions[, noise, actions_with_noise], tolerance}`: native actions of the policy, so any runtime can check the file |
