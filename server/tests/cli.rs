@@ -164,34 +164,47 @@ fn eval_runs_every_classical_controller_by_name() {
     assert_eq!(rollout["theta"].as_array().unwrap().len(), 441);
 }
 
+/// The conditions `baselines` and `card` report, in their order.
+const REPORTED_CONDITIONS: [&str; 5] = [
+    "nominal",
+    "report",
+    "original-code",
+    "varying-disk",
+    "inertia-1.5",
+];
+
+/// (controller, condition) of each row of a `baselines` or `card` JSON table.
+fn controller_condition_pairs(rows: &serde_json::Value) -> Vec<(String, String)> {
+    rows.as_array()
+        .unwrap()
+        .iter()
+        .map(|r| {
+            (
+                r["controller"].as_str().unwrap().to_string(),
+                r["condition"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect()
+}
+
+/// Every condition, each with `controllers` in order.
+fn every_condition_of(controllers: &[&str]) -> Vec<(String, String)> {
+    REPORTED_CONDITIONS
+        .iter()
+        .flat_map(|c| controllers.iter().map(|k| (k.to_string(), c.to_string())))
+        .collect()
+}
+
 #[test]
 fn baselines_evaluates_every_classical_controller_under_every_condition() {
     let v = stdout_json(&gyro(&["baselines", "--trials", "20", "--json"]));
     assert_eq!(v["trials"], 20);
     assert_eq!(v["seed"], gyro_sim::eval::DEFAULT_EVAL_SEED);
     let results = v["results"].as_array().unwrap();
-    let pairs: Vec<(&str, &str)> = results
-        .iter()
-        .map(|r| {
-            (
-                r["controller"].as_str().unwrap(),
-                r["condition"].as_str().unwrap(),
-            )
-        })
-        .collect();
-    let mut want = vec![];
-    for condition in [
-        "nominal",
-        "report",
-        "original-code",
-        "varying-disk",
-        "inertia-1.5",
-    ] {
-        for controller in ["fl", "pid", "fl-i"] {
-            want.push((controller, condition));
-        }
-    }
-    assert_eq!(pairs, want);
+    assert_eq!(
+        controller_condition_pairs(&v["results"]),
+        every_condition_of(&["fl", "pid", "fl-i"])
+    );
     for r in results {
         assert_eq!(r["report"]["trials"], 20);
     }
@@ -496,30 +509,10 @@ fn train_online_from_scratch_under_randomization_records_it_and_env_steps() {
         "--json",
     ]));
     assert_eq!(card["trained_on"], "report");
-    let rows: Vec<(String, String)> = card["evaluation"]["rows"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|r| {
-            (
-                r["controller"].as_str().unwrap().to_string(),
-                r["condition"].as_str().unwrap().to_string(),
-            )
-        })
-        .collect();
-    let mut want = vec![];
-    for condition in [
-        "nominal",
-        "report",
-        "original-code",
-        "varying-disk",
-        "inertia-1.5",
-    ] {
-        for controller in ["tiny", "fl", "pid", "fl-i"] {
-            want.push((controller.to_string(), condition.to_string()));
-        }
-    }
-    assert_eq!(rows, want);
+    assert_eq!(
+        controller_condition_pairs(&card["evaluation"]["rows"]),
+        every_condition_of(&["tiny", "fl", "pid", "fl-i"])
+    );
     let md = std::fs::read_to_string(models.join("tiny.md")).unwrap();
     for heading in [
         "### Nominal model",
