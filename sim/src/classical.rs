@@ -334,6 +334,8 @@ impl Policy for FlIntegral {
 pub struct Condition {
     /// `nominal`, `report`, `original-code`, `varying-disk` or `inertia-1.5`.
     pub name: &'static str,
+    /// What a table's heading calls it ("Nominal model", "`report` randomization", …).
+    pub title: String,
     /// The condition on the spec's default environment.
     pub env: EnvConfig,
 }
@@ -363,6 +365,10 @@ pub fn conditions() -> Vec<Condition> {
     .into_iter()
     .map(|(name, randomization)| Condition {
         name,
+        title: match randomization {
+            Randomization::None => "Nominal model".to_string(),
+            _ => format!("`{name}` randomization"),
+        },
         env: EnvConfig {
             randomization,
             ..EnvConfig::default()
@@ -396,10 +402,15 @@ pub fn beyond_training() -> Vec<Condition> {
     vec![
         Condition {
             name: "varying-disk",
+            title: format!(
+                "Varying disk speed (nominal model, ω = {omega} ± {} RPM at {} Hz)",
+                variation.amplitude_rpm, variation.frequency_hz
+            ),
             env: disk,
         },
         Condition {
             name: "inertia-1.5",
+            title: "Inertias ×1.5 (nominal model otherwise)".to_string(),
             env: EnvConfig {
                 inertia_scale: 1.5,
                 ..EnvConfig::default()

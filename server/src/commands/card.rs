@@ -6,7 +6,8 @@
 //! actions to ≤ 1e-5, checked at export on the embedded test vectors and in the learner's tract
 //! tests) under every condition of [`classical::reported_conditions`] (the nominal model, the
 //! `report` and `original-code` randomizations, a varying disk speed, inertias ×1.5) on the
-//! run's own environment otherwise, with the evaluation protocol's defaults (200 trials, seed `0x5EED_E7A1`, ±0.05 rad), and every
+//! run's own environment otherwise, with the evaluation protocol's defaults (200 trials, seed
+//! `0x5EED_E7A1`, ±0.05 rad), and every
 //! classical controller of [`gyro_sim::classical`] on the same trials.
 
 use std::path::{Path, PathBuf};
@@ -84,15 +85,16 @@ pub fn run(args: CardArgs) -> anyhow::Result<()> {
         threads: 1,
     };
 
+    let conditions = classical::reported_conditions();
     let mut rows = Vec::new();
-    for c in classical::reported_conditions() {
+    for c in &conditions {
         let randomization = c.env.randomization.name();
         let mut policy = AlgoPolicy {
             algo: algo.as_mut(),
             rng: gyro_learner::rng::seeded(DEFAULT_EVAL_SEED ^ 0xE7A1),
             label: label.clone(),
         };
-        let report = evaluate(&mut policy, &options(&c))
+        let report = evaluate(&mut policy, &options(c))
             .with_context(|| format!("evaluating {label} under {}", c.name))?;
         rows.push(Row {
             controller: name.to_string(),
@@ -102,7 +104,7 @@ pub fn run(args: CardArgs) -> anyhow::Result<()> {
         });
         for baseline in classical::names() {
             let mut controller = classical::by_name(baseline)?;
-            let report = evaluate(controller.as_mut(), &options(&c))
+            let report = evaluate(controller.as_mut(), &options(c))
                 .with_context(|| format!("evaluating {baseline} under {}", c.name))?;
             rows.push(Row {
                 controller: baseline.to_string(),
@@ -176,7 +178,7 @@ pub fn run(args: CardArgs) -> anyhow::Result<()> {
         &file("json"),
         serde_json::to_string_pretty(&card)?.as_bytes(),
     )?;
-    write(&file("md"), markdown(&card, &rows).as_bytes())?;
+    write(&file("md"), markdown(&card, &rows, &conditions).as_bytes())?;
 
     if args.json {
         println!("{}", serde_json::to_string_pretty(&card)?);
@@ -238,22 +240,8 @@ fn cell(v: Option<f64>, digits: usize) -> String {
     v.map_or("—".into(), |x| format!("{x:.digits$}"))
 }
 
-/// A condition as the card's headings name it.
-fn condition_heading(name: &str) -> String {
-    let (omega, disk) = classical::VARYING_DISK;
-    match name {
-        "nominal" => "Nominal model".to_string(),
-        "varying-disk" => format!(
-            "Varying disk speed (nominal model, ω = {omega} ± {} RPM at {} Hz)",
-            disk.amplitude_rpm, disk.frequency_hz
-        ),
-        "inertia-1.5" => "Inertias ×1.5 (nominal model otherwise)".to_string(),
-        other => format!("`{other}` randomization"),
-    }
-}
-
 /// The card as Markdown: what it is, how to reproduce and use it, and the tables.
-fn markdown(card: &Value, rows: &[Row]) -> String {
+fn markdown(card: &Value, rows: &[Row], conditions: &[classical::Condition]) -> String {
     let s = |v: &Value| match v {
         Value::String(s) => s.clone(),
         Value::Null => "—".into(),
@@ -319,10 +307,10 @@ fn markdown(card: &Value, rows: &[Row]) -> String {
         DEFAULT_EVAL_SEED,
         DEFAULT_BOUND
     ));
-    for c in classical::reported_conditions() {
+    for c in conditions {
         md.push_str(&format!(
             "### {}\n\n| controller | success % | MAE [rad] | MSSE [rad] | settling [s] | control variation [V/step] | control magnitude [V] |\n|---|---:|---:|---:|---:|---:|---:|\n",
-            condition_heading(c.name)
+            c.title
         ));
         for row in rows.iter().filter(|x| x.condition == c.name) {
             let (t, p) = (&row.report.theta, &row.report.phi);
@@ -345,12 +333,17 @@ fn markdown(card: &Value, rows: &[Row]) -> String {
         }
         md.push('\n');
     }
-    for row in rows.iter().filter(|x| x.controller == name) {
-        md.push_str(&row.report.to_table(&format!(
-            "### {name}, spec §9 table — {}",
-            condition_heading(row.condition)
-        )));
-        md.push('\n');
+    for c in conditions {
+        for row in rows
+            .iter()
+            .filter(|x| x.controller == name && x.condition == c.name)
+        {
+            md.push_str(
+                &row.report
+                    .to_table(&format!("### {name}, spec §9 table — {}", c.title)),
+            );
+            md.push('\n');
+        }
     }
     md.push_str(&format!(
         "## Step response (`step` scenario: θ_ref = 60°, from (0°, 20°) at rest, 200 RPM)\n\n![step response]({})\n",
