@@ -165,12 +165,13 @@ fn eval_runs_every_classical_controller_by_name() {
 }
 
 /// The conditions `baselines` and `card` report, in their order.
-const REPORTED_CONDITIONS: [&str; 5] = [
+const REPORTED_CONDITIONS: [&str; 6] = [
     "nominal",
     "report",
     "original-code",
     "varying-disk",
     "inertia-1.5",
+    "actuator-noise",
 ];
 
 /// (controller, condition) of each row of a `baselines` or `card` JSON table.
@@ -220,11 +221,27 @@ fn baselines_evaluates_every_classical_controller_under_every_condition() {
         "--json",
     ]));
     assert_eq!(results[8]["report"], eval);
+    // and `eval --actuator-noise` is the `actuator-noise` condition (its noise on the same trials)
+    let noisy = stdout_json(&gyro(&[
+        "eval",
+        "--policy",
+        "fl-i",
+        "--trials",
+        "20",
+        "--actuator-noise",
+        &gyro_sim::classical::ACTUATOR_NOISE.to_string(),
+        "--json",
+    ]));
+    assert_eq!(results[17]["report"], noisy);
+    assert_ne!(
+        results[2]["report"], noisy,
+        "the noise changes the nominal figures"
+    );
     let table = gyro(&["baselines", "--trials", "5"]);
     assert_ok(&table);
     let text = String::from_utf8(table.stdout).unwrap();
-    // fl and fl-i under five conditions
-    assert_eq!(text.lines().filter(|l| l.starts_with("| fl")).count(), 10);
+    // fl and fl-i under six conditions
+    assert_eq!(text.lines().filter(|l| l.starts_with("| fl")).count(), 12);
     assert!(text.contains("| pid | original-code |"), "{text}");
     assert!(text.contains("| fl-i | inertia-1.5 |"), "{text}");
 }

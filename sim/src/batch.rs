@@ -22,7 +22,8 @@
 // Lane loops index several arrays in lockstep on purpose: that is the shape the vectorizer needs.
 #![allow(clippy::needless_range_loop, clippy::manual_memcpy)]
 
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -119,6 +120,10 @@ struct Block {
     /// The episode ended on the previous step: the next step resets instead of integrating.
     done: [bool; LANES],
     rng: Vec<Xoshiro256PlusPlus>,
+    /// Per instance, the actuator noise's own stream (empty without noise): the instance's RNG
+    /// jumped 2¹²⁸ draws ahead, so that noise leaves the resets' draws — every trial's initial
+    /// condition and parameters — exactly those of the same seed without noise.
+    noise_rng: Vec<Xoshiro256PlusPlus>,
     /// Instances in use (the last block of a batch may be partly padding).
     len: usize,
 }
@@ -158,7 +163,13 @@ struct StepCtx<'a> {
 }
 
 impl Block {
-    fn new(first_index: usize, len: usize, seed: u64, nominal: &PhysParams) -> Block {
+    fn new(
+        first_index: usize,
+        len: usize,
+        seed: u64,
+        nominal: &PhysParams,
+        actuator_noise: bool,
+    ) -> Block {
         let z = [0.0; LANES];
         let mut b = Block {
             theta: z,
@@ -179,13 +190,18 @@ impl Block {
             step: [0; LANES],
             done: [true; LANES],
             rng: Vec::with_capacity(len),
+            noise_rng: Vec::new(),
             len,
         };
         for l in 0..len {
-            b.rng.push(Xoshiro256PlusPlus::seed_from_u64(instance_seed(
-                seed,
-                (first_index + l) as u64,
-            )));
+            let rng =
+                Xoshiro256PlusPlus::seed_from_u64(instance_seed(seed, (first_index + l) as u64));
+            if actuator_noise {
+                let mut noise = rng.clone();
+                noise.jump();
+                b.noise_rng.push(noise);
+            }
+            b.rng.push(rng);
         }
         b
     }
@@ -451,8 +467,19 @@ impl Block {
             let at = cfg.applied_action(actions[2 * l] as f64);
             let ap = cfg.applied_action(actions[2 * l + 1] as f64);
             applied[l] = [at, ap];
-            tq_theta[l] = K_THETA * MAX_VOLTAGE * at;
-            tq_phi[l] = K_PHI * MAX_VOLTAGE * ap;
+            let [vt, vp] = if cfg.actuator_noise > 0.0 {
+                let rng = &mut self.noise_rng[l];
+                let zt: f64 = rng.sample(StandardNormal);
+                let zp: f64 = rng.sample(StandardNormal);
+                [
+                    cfg.applied_action(at + cfg.actuator_noise * zt),
+                    cfg.applied_action(ap + cfg.actuator_noise * zp),
+                ]
+            } else {
+                [at, ap]
+            };
+            tq_theta[l] = K_THETA * MAX_VOLTAGE * vt;
+            tq_phi[l] = K_PHI * MAX_VOLTAGE * vp;
         }
         let len = self.len;
         match samples.as_deref_mut() {
@@ -627,7 +654,15 @@ impl BatchEnv {
         }
         let nominal = config.nominal_params();
         let blocks = (0..len.div_ceil(LANES))
-            .map(|b| Block::new(b * LANES, (len - b * LANES).min(LANES), seed, &nominal))
+            .map(|b| {
+                Block::new(
+                    b * LANES,
+                    (len - b * LANES).min(LANES),
+                    seed,
+                    &nominal,
+                    config.actuator_noise > 0.0,
+                )
+            })
             .collect();
         let pool = if threads > 1 {
             Some(
@@ -809,7 +844,10 @@ impl BatchEnv {
             + self
                 .blocks
                 .iter()
-                .map(|b| b.rng.capacity() * std::mem::size_of::<Xoshiro256PlusPlus>())
+                .map(|b| {
+                    (b.rng.capacity() + b.noise_rng.capacity())
+                        * std::mem::size_of::<Xoshiro256PlusPlus>()
+                })
                 .sum::<usize>();
         let out = &self.out;
         let buffers = (out.observations.capacity() + out.rewards.capacity()) * 4

@@ -328,11 +328,11 @@ impl Policy for FlIntegral {
 }
 
 /// A condition the baselines are reported under: the spec's default environment with one
-/// randomization preset, or (beyond the training distributions) a disk speed that varies or
-/// heavier gimbals.
+/// randomization preset, or (beyond the training distributions) a disk speed that varies,
+/// heavier gimbals or a noisy actuator.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Condition {
-    /// `nominal`, `report`, `original-code`, `varying-disk` or `inertia-1.5`.
+    /// `nominal`, `report`, `original-code`, `varying-disk`, `inertia-1.5` or `actuator-noise`.
     pub name: &'static str,
     /// What a table's heading calls it ("Nominal model", "`report` randomization", …).
     pub title: String,
@@ -342,13 +342,14 @@ pub struct Condition {
 
 impl Condition {
     /// The condition on another environment (a run's own friction, substeps, reward): `base`
-    /// with the fields a condition sets (randomization, inertia scale, disk variation and the
-    /// disk-speed reset range) taken from [`Condition::env`].
+    /// with the fields a condition sets (randomization, inertia scale, disk variation, the
+    /// disk-speed reset range and actuator noise) taken from [`Condition::env`].
     pub fn on(&self, base: &EnvConfig) -> EnvConfig {
         let mut env = base.clone();
         env.randomization = self.env.randomization;
         env.inertia_scale = self.env.inertia_scale;
         env.disk_variation = self.env.disk_variation;
+        env.actuator_noise = self.env.actuator_noise;
         env.reset.omega_rpm = self.env.reset.omega_rpm;
         env
     }
@@ -387,8 +388,14 @@ pub const VARYING_DISK: (f64, DiskVariation) = (
     },
 );
 
+/// The actuator noise of [`beyond_training`]'s `actuator-noise`: Gaussian, 5 % of full scale
+/// (0.5 V rms) on each axis, drawn every control step ([`EnvConfig::actuator_noise`]): enough to
+/// part the controllers that reject a disturbance from those that do not (BENCHMARKS.md).
+pub const ACTUATOR_NOISE: f64 = 0.05;
+
 /// Conditions beyond the training distributions, on the nominal model otherwise: `varying-disk`
-/// ([`VARYING_DISK`], every trial at 200 RPM on average) and `inertia-1.5` (every inertia ×1.5).
+/// ([`VARYING_DISK`], every trial at 200 RPM on average), `inertia-1.5` (every inertia ×1.5) and
+/// `actuator-noise` ([`ACTUATOR_NOISE`]).
 pub fn beyond_training() -> Vec<Condition> {
     let (omega, variation) = VARYING_DISK;
     let mut disk = EnvConfig {
@@ -413,6 +420,17 @@ pub fn beyond_training() -> Vec<Condition> {
             title: "Inertias ×1.5 (nominal model otherwise)".to_string(),
             env: EnvConfig {
                 inertia_scale: 1.5,
+                ..EnvConfig::default()
+            },
+        },
+        Condition {
+            name: "actuator-noise",
+            title: format!(
+                "Actuator noise (nominal model, Gaussian, {} V rms per axis every step)",
+                ACTUATOR_NOISE * MAX_VOLTAGE
+            ),
+            env: EnvConfig {
+                actuator_noise: ACTUATOR_NOISE,
                 ..EnvConfig::default()
             },
         },
@@ -645,7 +663,8 @@ mod tests {
                 "report",
                 "original-code",
                 "varying-disk",
-                "inertia-1.5"
+                "inertia-1.5",
+                "actuator-noise"
             ]
         );
         let mut base = EnvConfig {

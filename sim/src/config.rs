@@ -270,7 +270,21 @@ pub struct EnvConfig {
     pub reset: ResetRanges,
     pub references: References,
     pub disk_variation: Option<DiskVariation>,
+    /// Standard deviation of the actuator noise, as a fraction of full scale (±1 = ±10 V): each
+    /// control step adds zero-mean Gaussian noise of this deviation to each axis's saturated
+    /// action, holds it over the step and saturates again (the amplifier's rails). The reward's
+    /// control penalty and the evaluation's recorded voltages are the commanded action's, not
+    /// the noise's. 0 (the default) draws nothing.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub actuator_noise: f64,
 }
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
+}
+
+/// Largest actuator noise accepted (as a fraction of full scale).
+pub const MAX_ACTUATOR_NOISE: f64 = 1.0;
 
 impl Default for EnvConfig {
     fn default() -> Self {
@@ -287,6 +301,7 @@ impl Default for EnvConfig {
             reset: ResetRanges::default(),
             references: References::Random,
             disk_variation: None,
+            actuator_noise: 0.0,
         }
     }
 }
@@ -346,6 +361,14 @@ impl EnvConfig {
             return Err(SimError::InvalidConfig(format!(
                 "inertia_scale must be in (0, 1000], got {}",
                 self.inertia_scale
+            )));
+        }
+        if !(self.actuator_noise.is_finite()
+            && (0.0..=MAX_ACTUATOR_NOISE).contains(&self.actuator_noise))
+        {
+            return Err(SimError::InvalidConfig(format!(
+                "actuator_noise must be in [0, {MAX_ACTUATOR_NOISE}] (a fraction of full scale), got {}",
+                self.actuator_noise
             )));
         }
         self.reward.validate()?;

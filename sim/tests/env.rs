@@ -50,6 +50,11 @@ fn same_seed_and_index_give_the_same_episodes_whatever_the_batch_and_threads() {
             randomization: Randomization::Report,
             ..EnvConfig::default()
         },
+        EnvConfig {
+            randomization: Randomization::Report,
+            actuator_noise: 0.05,
+            ..EnvConfig::default()
+        },
     ] {
         // 250 steps cross two autoresets.
         let reference = run(&config, 13, 1, 250, 13);
@@ -234,6 +239,7 @@ fn fl_degrades_under_report_randomization() {
 fn vector_and_portable_kernels_agree_bit_for_bit() {
     let config = EnvConfig {
         randomization: Randomization::Report,
+        actuator_noise: 0.05,
         ..EnvConfig::default()
     };
     let mut wide = BatchEnv::new(config.clone(), 37, 5, 1).unwrap();
@@ -246,5 +252,129 @@ fn vector_and_portable_kernels_agree_bit_for_bit() {
         let b = portable.step(&actions).unwrap().clone();
         assert_eq!(a.observations, b.observations, "step {k}");
         assert_eq!(a.rewards, b.rewards);
+    }
+}
+
+/// An environment whose every instance starts at rest at θ = φ = 0 with the disk stopped, on the
+/// frictionless nominal model: from there one control step of a small constant action u on both
+/// axes gives θ̇ = k_θ·10 V·u·T_s / J2 and φ̇ = k_φ·10 V·u·T_s / J3 up to terms second order in
+/// the velocities (≈ 1e-4 relative here), so the step's velocities recover the applied actions.
+fn at_rest(actuator_noise: f64) -> EnvConfig {
+    let zero = gyro_sim::config::Range { lo: 0.0, hi: 0.0 };
+    let mut config = EnvConfig {
+        actuator_noise,
+        ..EnvConfig::default()
+    };
+    let r = &mut config.reset;
+    (r.theta, r.theta_dot, r.phi, r.phi_dot, r.omega_rpm) = (zero, zero, zero, zero, zero);
+    config
+}
+
+/// The actions that one step from [`at_rest`] applied, recovered from the velocities it reached.
+fn applied_actions(config: &EnvConfig, commanded: [f32; 2], n: usize, seed: u64) -> Vec<[f64; 2]> {
+    use gyro_sim::params::{Inertias, CONTROL_PERIOD, K_PHI, K_THETA, MAX_VOLTAGE};
+    let p = gyro_sim::params::PhysParams::new(
+        &Inertias::NOMINAL,
+        gyro_sim::params::Friction::default(),
+        false,
+    );
+    let mut env = BatchEnv::new(config.clone(), n, seed, 1).unwrap();
+    env.reset();
+    let actions: Vec<f32> = (0..n).flat_map(|_| commanded).collect();
+    env.step(&actions).unwrap();
+    let mut states = Vec::new();
+    env.true_states(&mut states);
+    states
+        .iter()
+        .map(|s| {
+            [
+                s.theta_dot * p.j2 / (K_THETA * MAX_VOLTAGE * CONTROL_PERIOD),
+                s.phi_dot * p.j3 / (K_PHI * MAX_VOLTAGE * CONTROL_PERIOD),
+            ]
+        })
+        .collect()
+}
+
+#[test]
+fn actuator_noise_is_zero_mean_gaussian_of_the_given_deviation() {
+    let sigma = 0.02;
+    let n = 8192;
+    // Without noise the recovery is exact to the second-order terms: the check of the check.
+    for a in applied_actions(&at_rest(0.0), [0.01, -0.01], 64, 3) {
+        assert!(
+            (a[0] - 0.01).abs() < 1e-5 && (a[1] + 0.01).abs() < 1e-5,
+            "{a:?}"
+        );
+    }
+    let applied = applied_actions(&at_rest(sigma), [0.01, -0.01], n, 3);
+    for (axis, commanded) in [(0, 0.01), (1, -0.01)] {
+        let noise: Vec<f64> = applied.iter().map(|a| a[axis] - commanded).collect();
+        let mean = noise.iter().sum::<f64>() / n as f64;
+        let var = noise.iter().map(|z| (z - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+        let kurtosis =
+            noise.iter().map(|z| (z - mean).powi(4)).sum::<f64>() / n as f64 / var.powi(2);
+        // 5 standard errors: mean σ/√n, variance σ²·√(2/n), kurtosis √(24/n).
+        assert!(
+            mean.abs() < 5.0 * sigma / (n as f64).sqrt(),
+            "axis {axis}: mean {mean}"
+        );
+        assert!(
+            (var / (sigma * sigma) - 1.0).abs() < 5.0 * (2.0 / n as f64).sqrt(),
+            "axis {axis}: std {} against {sigma}",
+            var.sqrt()
+        );
+        assert!(
+            (kurtosis - 3.0).abs() < 5.0 * (24.0 / n as f64).sqrt(),
+            "axis {axis}: kurtosis {kurtosis}"
+        );
+    }
+    // The axes draw independently.
+    let corr = applied
+        .iter()
+        .map(|a| (a[0] - 0.01) * (a[1] + 0.01))
+        .sum::<f64>()
+        / n as f64
+        / (sigma * sigma);
+    assert!(
+        corr.abs() < 5.0 / (n as f64).sqrt(),
+        "θ/φ noise correlation {corr}"
+    );
+}
+
+#[test]
+fn actuator_noise_saturates_at_the_rails_and_leaves_the_resets_alone() {
+    // A full-scale command with noise never exceeds full scale (the recovery is good to ≈ 1e-3
+    // at full scale): the half of the draws that would push past the rail sits on it.
+    let applied = applied_actions(&at_rest(0.5), [1.0, -1.0], 512, 9);
+    for a in &applied {
+        assert!(a[0] <= 1.0 + 1e-3 && a[1] >= -1.0 - 1e-3, "{a:?}");
+    }
+    let on_rail = applied.iter().filter(|a| a[0] > 0.99).count();
+    assert!(
+        (200..312).contains(&on_rail),
+        "{on_rail} of 512 on the rail"
+    );
+    // Noise has its own stream: the same seed starts every episode where it starts without
+    // noise (the same trials, for paired comparisons), and the rewards' control penalty is the
+    // commanded action's.
+    let quiet = EnvConfig {
+        randomization: Randomization::Report,
+        ..EnvConfig::default()
+    };
+    let noisy = EnvConfig {
+        actuator_noise: 0.1,
+        ..quiet.clone()
+    };
+    let (a, b) = (run(&quiet, 16, 1, 230, 16), run(&noisy, 16, 1, 230, 16));
+    assert_eq!(a[0], b[0], "first observations");
+    // After the autoreset at step 110 the next episode starts from the same state too.
+    assert_eq!(a[111].0, b[111].0, "observations after the autoreset");
+    assert_ne!(a[5].0, b[5].0, "noise changes the trajectory");
+    // and an invalid deviation is a clear error
+    for bad in [-0.1, 1.5, f64::NAN] {
+        let err = BatchEnv::new(at_rest(bad), 4, 0, 1)
+            .err()
+            .expect("rejected");
+        assert!(err.to_string().contains("actuator_noise"), "{err}");
     }
 }

@@ -1,6 +1,6 @@
 //! `baselines`: every classical controller of the registry ([`gyro_sim::classical`]: fl, pid,
 //! fl-i) on the evaluation protocol under the nominal model, `report` and `original-code`
-//! randomization, and beyond them a varying disk speed and heavier gimbals
+//! randomization, and beyond them a varying disk speed, heavier gimbals and a noisy actuator
 //! ([`classical::reported_conditions`]) — the anchors the learned controllers are held
 //! against — as one table or JSON;
 //! with `--tune`, the reproducible gain search that chose the defaults.

@@ -5,7 +5,8 @@
 //! The card evaluates the selected checkpoint's native policy (the ONNX file computes the same
 //! actions to ≤ 1e-5, checked at export on the embedded test vectors and in the learner's tract
 //! tests) under every condition of [`classical::reported_conditions`] (the nominal model, the
-//! `report` and `original-code` randomizations, a varying disk speed, inertias ×1.5) on the
+//! `report` and `original-code` randomizations, a varying disk speed, inertias ×1.5, actuator
+//! noise) on the
 //! run's own environment otherwise, with the evaluation protocol's defaults (200 trials, seed
 //! `0x5EED_E7A1`, ±0.05 rad), and every
 //! classical controller of [`gyro_sim::classical`] on the same trials.

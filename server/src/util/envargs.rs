@@ -25,6 +25,10 @@ pub struct EnvArgs {
     /// RK4 substeps per 50 ms control step (more is more accurate and slower).
     #[arg(long, default_value_t = 4, value_name = "N")]
     pub substeps: u32,
+    /// Actuator noise: the standard deviation of the Gaussian noise added to each axis's action
+    /// every control step, as a fraction of full scale (0.05 = 0.5 V); 0 is none.
+    #[arg(long, default_value_t = 0.0, value_name = "SIGMA")]
+    pub actuator_noise: f64,
 }
 
 impl EnvArgs {
@@ -41,6 +45,9 @@ impl EnvArgs {
             base.saturate_actions = false;
         }
         base.substeps = self.substeps;
+        if self.actuator_noise != 0.0 {
+            base.actuator_noise = self.actuator_noise;
+        }
         base.validate().context("invalid environment options")?;
         Ok(base)
     }
