@@ -536,6 +536,7 @@ fn train_online_from_scratch_under_randomization_records_it_and_env_steps() {
         "### `report` randomization",
         "### Varying disk speed (nominal model, ω = 200 ± 50 RPM at 0.5 Hz)",
         "### Inertias ×1.5",
+        "### Actuator noise (nominal model, Gaussian, 0.5 V rms per axis every step)",
     ] {
         assert!(md.contains(heading), "{heading} in {md}");
     }
