@@ -272,7 +272,8 @@ pub struct EnvConfig {
     pub disk_variation: Option<DiskVariation>,
     /// Standard deviation of the actuator noise, as a fraction of full scale (±1 = ±10 V): each
     /// control step adds zero-mean Gaussian noise of this deviation to each axis's saturated
-    /// action, holds it over the step and saturates again (the amplifier's rails). The reward's
+    /// action, holds it over the step and saturates again (the amplifier's rails; neither clip
+    /// with `saturate_actions` off). The reward's
     /// control penalty and the evaluation's recorded voltages are the commanded action's, not
     /// the noise's. 0 (the default) draws nothing.
     #[serde(skip_serializing_if = "is_zero")]
