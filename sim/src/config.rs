@@ -276,12 +276,7 @@ pub struct EnvConfig {
     /// with `saturate_actions` off). The reward's
     /// control penalty and the evaluation's recorded voltages are the commanded action's, not
     /// the noise's. 0 (the default) draws nothing.
-    #[serde(skip_serializing_if = "is_zero")]
     pub actuator_noise: f64,
-}
-
-fn is_zero(x: &f64) -> bool {
-    *x == 0.0
 }
 
 /// Largest actuator noise accepted (as a fraction of full scale).
@@ -510,6 +505,16 @@ mod tests {
             var.sqrt()
         );
         assert!((fric / n as f64 - 0.025).abs() < 0.001);
+    }
+
+    #[test]
+    fn every_field_is_a_json_key_even_at_its_default() {
+        let noisy = EnvConfig::from_json(r#"{"actuator_noise": 0.05}"#).unwrap();
+        assert_eq!(noisy.actuator_noise, 0.05);
+        let json = serde_json::to_string(&EnvConfig::default()).unwrap();
+        assert_eq!(EnvConfig::from_json(&json).unwrap(), EnvConfig::default());
+        let err = EnvConfig::from_json(r#"{"actuator_noise": 2}"#).unwrap_err();
+        assert!(err.to_string().contains("actuator_noise"), "{err}");
     }
 
     #[test]

@@ -397,6 +397,14 @@ mod tests {
         let env = p.env_for(&EnvConfig::default()).unwrap();
         assert_eq!(env.randomization, gyro_sim::config::Randomization::Report);
         assert_eq!(p.label(), "sac [report]");
+        // every field of the configuration is a key, the ones at their defaults included
+        let noisy = plan(
+            &spec(r#"{"algo":"sac","online_steps":10,"env":{"actuator_noise":0.05}}"#),
+            &no_files,
+        )
+        .and_then(|p| p.env_for(&EnvConfig::default()))
+        .unwrap();
+        assert_eq!(noisy.actuator_noise, 0.05);
         let e = plan(
             &spec(r#"{"algo":"sac","online_steps":1,"env":{"gravity":1}}"#),
             &no_files,
