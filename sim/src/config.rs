@@ -273,9 +273,8 @@ pub struct EnvConfig {
     /// Standard deviation of the actuator noise, as a fraction of full scale (±1 = ±10 V): each
     /// control step adds zero-mean Gaussian noise of this deviation to each axis's saturated
     /// action, holds it over the step and saturates again (the amplifier's rails; neither clip
-    /// with `saturate_actions` off). The reward's
-    /// control penalty and the evaluation's recorded voltages are the commanded action's, not
-    /// the noise's. 0 (the default) draws nothing.
+    /// with `saturate_actions` off). The reward's control penalty and the evaluation's recorded
+    /// voltages are the commanded action's, not the noise's. 0 (the default) draws nothing.
     pub actuator_noise: f64,
 }
 
@@ -359,9 +358,8 @@ impl EnvConfig {
                 self.inertia_scale
             )));
         }
-        if !(self.actuator_noise.is_finite()
-            && (0.0..=MAX_ACTUATOR_NOISE).contains(&self.actuator_noise))
-        {
+        // The range check also refuses NaN and infinities.
+        if !(0.0..=MAX_ACTUATOR_NOISE).contains(&self.actuator_noise) {
             return Err(SimError::InvalidConfig(format!(
                 "actuator_noise must be in [0, {MAX_ACTUATOR_NOISE}] (a fraction of full scale), got {}",
                 self.actuator_noise
