@@ -25,8 +25,9 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+# ALGO[:FEATURES[:KEY=VALUE]]: the features and one extra setting, when not the defaults.
 ALGORITHMS = ["bc", "qam", "trqam", "fql", "sac", "td3", "parpi", "td3bc", "sac:fine-errors",
-              "trqam:fine-errors"]
+              "trqam:fine-errors", "sac:errors:anchor=true"]
 # Small networks and a short offline phase: the check is about the export, not the learning.
 TRAIN_SETTINGS = [
     "batch_size=32",
@@ -92,11 +93,14 @@ def max_diff(a, b):
 
 
 def check(binary, work, entry, rng, hidden, updates):
-    algo, _, features = entry.partition(":")
-    run_dir = work / entry.replace(":", "-")
+    algo, _, rest = entry.partition(":")
+    features, _, extra = rest.partition(":")
+    run_dir = work / entry.replace(":", "-").replace("=", "-")
     settings = [*TRAIN_SETTINGS, f"hidden={hidden}"]
     if features:
         settings.append(f"observation={features}")
+    if extra:
+        settings.append(extra)
     if algo in SEPARATE_CRITIC:
         settings.append("critic_hidden=16x2")
     if algo in PRETRAINED:
@@ -109,6 +113,7 @@ def check(binary, work, entry, rng, hidden, updates):
     meta = session.get_modelmeta().custom_metadata_map
     assert meta["gyro.algorithm"] == algo, meta["gyro.algorithm"]
     assert meta["gyro.observation_features"] == (features or "errors"), meta
+    assert ("anchored" in meta["gyro.policy"]) == (extra == "anchor=true"), meta["gyro.policy"]
     inputs = [i.name for i in session.get_inputs()]
     row = {"algo": entry, "updates": summary["updates"], "size": summary["size"]}
 

@@ -43,6 +43,18 @@ pub fn fine_error(sin_e: f64) -> f64 {
     0.5 * (sin_e + (sin_e / FINE_ERROR_SCALE).tanh())
 }
 
+/// The feature values a state at rest on its target has, under [`Observation::Errors`] and
+/// [`Observation::FineErrors`] (g(0) = 0): zero errors (cos 1, sin 0) and zero gimbal velocities;
+/// the gimbal angle φ and the disk speed ω are any. Pairs of (feature index, value).
+///
+/// There the right action is exactly zero on every model the environment draws: with the gimbals
+/// at rest no gyroscopic, Coriolis or viscous torque acts and Coulomb friction holds, so any
+/// voltage moves the state off the target. An anchored policy ([`crate::algos::kit`]'s
+/// tanh-Gaussian with `anchor`) subtracts its network's output at this point, so that its mean
+/// action there is zero by construction rather than to the precision a critic resolves.
+pub const ERRORS_EQUILIBRIUM: [(usize, f32); 6] =
+    [(0, 1.0), (1, 0.0), (2, 0.0), (5, 0.0), (6, 1.0), (7, 0.0)];
+
 /// Which features an agent's networks see.
 ///
 /// The default is [`Observation::Errors`]: on the gyroscope it is the difference between not
@@ -73,6 +85,15 @@ impl Observation {
                 "observation `{other}` is not one of {}",
                 Observation::NAMES
             ))),
+        }
+    }
+
+    /// The features fixed at an equilibrium ([`ERRORS_EQUILIBRIUM`]); none for the raw
+    /// observation, where the angles' and the references' entries fix no single value.
+    pub fn equilibrium(self) -> Option<&'static [(usize, f32)]> {
+        match self {
+            Observation::Raw => None,
+            Observation::Errors | Observation::FineErrors => Some(&ERRORS_EQUILIBRIUM),
         }
     }
 

@@ -175,6 +175,20 @@ pub fn lookup(name: &str) -> Result<&'static Entry> {
     })
 }
 
+/// An anchored policy (`anchor=true`) fixes the features of an equilibrium, which only the
+/// error encodings have ([`Observation::equilibrium`]).
+fn check_anchor(algo: &str, config: &Value, observation: Observation) -> Result<()> {
+    let anchored = config.get("anchor").and_then(Value::as_bool) == Some(true);
+    if anchored && observation.equilibrium().is_none() {
+        return Err(invalid(format!(
+            "{algo}: anchor=true needs observation=errors or fine-errors (the features of a \
+             state at rest on its target), not `{}`",
+            observation.name()
+        )));
+    }
+    Ok(())
+}
+
 /// The observation features a recorded configuration names (raw when it names none).
 pub fn recorded_observation(config: &Value) -> Result<Observation> {
     match config.get(OBSERVATION_KEY) {
@@ -222,6 +236,7 @@ impl Entry {
         }
         let mut json =
             (self.ops.configure)(&own).map_err(|e| invalid(format!("{}: {e}", self.name)))?;
+        check_anchor(self.name, &json, observation)?;
         if let Some(fields) = json.as_object_mut() {
             fields.insert(OBSERVATION_KEY.into(), observation.name().into());
         }
@@ -232,6 +247,7 @@ impl Entry {
     /// wrapped in its observation features.
     pub fn build(&self, config: &Value, rng: &mut RunRng) -> Result<Box<dyn Algorithm>> {
         let observation = recorded_observation(config)?;
+        check_anchor(self.name, config, observation)?;
         let algo = (self.ops.build)(&own_config(config), rng)
             .map_err(|e| invalid(format!("{}: {e}", self.name)))?;
         Ok(Encoded::wrap(algo, observation))
@@ -378,6 +394,23 @@ mod tests {
             .err()
             .unwrap();
         assert!(e.to_string().contains("raw, errors"), "{e}");
+        // An anchored policy needs the features of an equilibrium: not the raw observation,
+        // whether set or recorded.
+        for algo in ["sac", "parpi"] {
+            let e = build(
+                algo,
+                &settings(&[("anchor", "true"), ("observation", "raw")]),
+                0,
+            )
+            .err()
+            .unwrap()
+            .to_string();
+            assert!(e.contains("anchor=true needs observation=errors"), "{e}");
+            let (_, mut json) = build(algo, &settings(&[("anchor", "true")]), 0).unwrap();
+            json[OBSERVATION_KEY] = "raw".into();
+            let e = from_recorded(algo, &json).err().unwrap().to_string();
+            assert!(e.contains("anchor=true"), "{e}");
+        }
     }
 
     #[test]

@@ -177,6 +177,12 @@ impl AlgoConfig for SacConfig {
     fn critics(&self) -> Option<usize> {
         Some(2)
     }
+    fn variant(&self) -> String {
+        match self.anchor {
+            true => "-anchored".into(),
+            false => String::new(),
+        }
+    }
 }
 
 #[cfg(test)]
@@ -342,6 +348,56 @@ mod tests {
             // A 32×2 ReLU critic's peak sits a few hundredths off the true one.
             assert!((got - want).abs() < 0.1, "mean action {mean:?}");
         }
+    }
+
+    /// An anchored policy's mean action is exactly 0 at every equilibrium (zero errors, zero
+    /// velocities, any φ and ω), and elsewhere tanh(m(s) − m(s₀)) of the unanchored network with
+    /// the same weights; it trains and resumes exactly like the unanchored one.
+    #[test]
+    fn an_anchored_policy_rests_exactly_on_the_target() {
+        use crate::features::ERRORS_EQUILIBRIUM;
+        let config = |anchor| SacConfig {
+            actor_hidden: vec![16, 16],
+            critic_hidden: vec![16, 16],
+            anchor,
+            ..SacConfig::default()
+        };
+        // `anchor` draws nothing: the same seed gives the same weights.
+        let mut anchored = Sac::new(config(true), &mut seeded(4)).unwrap();
+        let mut plain = Sac::new(config(false), &mut seeded(4)).unwrap();
+        let n = 64;
+        let features: Vec<f32> = (0..n * OBS_DIM)
+            .map(|i| ((i * 7919 % 2001) as f32 / 1000.0 - 1.0) * 0.9)
+            .collect();
+        let mut at_rest = features.clone();
+        for row in at_rest.chunks_exact_mut(OBS_DIM) {
+            for &(i, v) in &ERRORS_EQUILIBRIUM {
+                row[i] = v;
+            }
+        }
+        let act = |algo: &mut Sac, s: &[f32]| {
+            let mut a = vec![0.0f32; s.len() / OBS_DIM * ACT_DIM];
+            algo.act(s, &mut a, &mut seeded(0), false).unwrap();
+            a
+        };
+        assert!(act(&mut anchored, &at_rest).iter().all(|&a| a == 0.0));
+        let unanchored_at_rest = act(&mut plain, &at_rest);
+        assert!(unanchored_at_rest.iter().any(|a| a.abs() > 1e-3));
+        // Elsewhere: tanh(m(s) − m(s₀)) from the plain network's means (atanh of its actions).
+        let (a, p) = (act(&mut anchored, &features), act(&mut plain, &features));
+        for (i, got) in a.iter().enumerate() {
+            let want = ((p[i] as f64).atanh() - (unanchored_at_rest[i] as f64).atanh()).tanh();
+            assert!((*got as f64 - want).abs() < 1e-5, "{i}: {got} vs {want}");
+        }
+        assert!(a.iter().zip(&p).any(|(x, y)| (x - y).abs() > 1e-3));
+        // Updates move it and keep the anchor; save, load and continue are exact.
+        let mut b = Sac::new(config(true), &mut seeded(2)).unwrap();
+        check_resume(&mut anchored, &mut b, OBS_DIM, ACT_DIM, 3, 3);
+        assert!(act(&mut anchored, &at_rest).iter().all(|&a| a == 0.0));
+        // The anchor is part of the configuration a checkpoint must match.
+        let d = tempfile::tempdir().unwrap();
+        anchored.save(d.path()).unwrap();
+        assert!(plain.load(d.path()).is_err());
     }
 
     #[test]

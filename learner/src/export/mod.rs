@@ -10,7 +10,7 @@
 //!
 //! | [`PolicyGraph`] | a = … | algorithms |
 //! |---|---|---|
-//! | [`PolicyGraph::Mlp`] | head(MLP(s)), head tanh (TD3, TD3+BC), tanh of the mean half (SAC, ParPI) or clip | td3, td3bc, sac, parpi |
+//! | [`PolicyGraph::Mlp`] | head(MLP(s)), head tanh (TD3, TD3+BC), tanh of the mean half (SAC, ParPI) or clip; anchored: head(MLP(s) − MLP(s₀)) | td3, td3bc, sac, parpi |
 //! | [`PolicyGraph::NoiseConditioned`] | clip(MLP([s; z]), −1, 1) | fql |
 //! | [`PolicyGraph::EulerFlow`] | clip(x_K), x_{k+1} = x_k + h·v([s; x_k; τ_k]), x₀ the noise | bc, qam, trqam |
 //!
@@ -81,8 +81,14 @@ pub enum Head {
 /// documentation's table).
 #[derive(Clone, Debug, PartialEq)]
 pub enum PolicyGraph {
-    /// a = head(MLP(s)).
-    Mlp { net: Network, head: Head },
+    /// a = head(MLP(s)); with an anchor, a = head(MLP(s) − MLP(s₀)) where s₀ is s with the
+    /// anchor's (feature index, value) pairs set (an equilibrium,
+    /// [`crate::features::ERRORS_EQUILIBRIUM`]), so that the action there is exactly 0.
+    Mlp {
+        net: Network,
+        head: Head,
+        anchor: Option<Vec<(usize, f32)>>,
+    },
     /// a = clip(MLP([s; z]), −1, 1) with the noise z (0: the deterministic policy).
     NoiseConditioned { net: Network },
     /// a = clip(x_K, −1, 1): x_{k+1} = x_k + h·v(s, x_k, τ_k), v = MLP([s; x; τ]), h = 1/K,
@@ -234,13 +240,17 @@ impl PolicyGraph {
     /// One line for a person: the computation and the network.
     pub fn describe(&self) -> String {
         match self {
-            PolicyGraph::Mlp { net, head } => {
+            PolicyGraph::Mlp { net, head, anchor } => {
                 let head = match head {
                     Head::Tanh => "tanh",
                     Head::TanhOfMean => "tanh of the mean (tanh-Gaussian)",
                     Head::Clip => "clip",
                 };
-                format!("{head} of an {}", net.describe())
+                let anchored = match anchor {
+                    Some(_) => ", anchored at rest on the target",
+                    None => "",
+                };
+                format!("{head} of an {}{anchored}", net.describe())
             }
             PolicyGraph::NoiseConditioned { net } => {
                 format!(
@@ -279,8 +289,14 @@ impl ExportedPolicy {
             Ok(())
         };
         match &self.graph {
-            PolicyGraph::Mlp { net, head } => {
+            PolicyGraph::Mlp { net, head, anchor } => {
                 check_io(net, OBS_DIM, "the policy network")?;
+                for &(i, v) in anchor.iter().flatten() {
+                    ensure!(
+                        i < OBS_DIM && v.is_finite(),
+                        "the anchor fixes feature {i} to {v} (features 0..{OBS_DIM}, finite values)"
+                    );
+                }
                 let expected = match head {
                     Head::TanhOfMean => 2 * ACT_DIM,
                     Head::Tanh | Head::Clip => ACT_DIM,
@@ -338,8 +354,19 @@ impl ExportedPolicy {
             (None, None) => vec![],
         };
         Ok(match &self.graph {
-            PolicyGraph::Mlp { net, head } => {
-                let out = net.forward(&s, n);
+            PolicyGraph::Mlp { net, head, anchor } => {
+                let mut out = net.forward(&s, n);
+                if let Some(anchor) = anchor {
+                    let mut s0 = s.clone();
+                    for row in s0.chunks_exact_mut(OBS_DIM) {
+                        for &(i, v) in anchor {
+                            row[i] = v;
+                        }
+                    }
+                    for (y, y0) in out.iter_mut().zip(net.forward(&s0, n)) {
+                        *y -= y0;
+                    }
+                }
                 let width = net.output_dim();
                 out.chunks_exact(width)
                     .flat_map(|row| {

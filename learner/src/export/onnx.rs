@@ -13,10 +13,12 @@
 //!   deterministic policy — when it is not fed. Runtimes that fold initializers into constants
 //!   (tract does) always use 0; for them [`NoiseInput::Required`] makes it a plain `[N, 2]` input.
 //! - Output `action`: float `[N, 2]` in [−1, 1] (volts = 10·action).
+//! - An anchored MLP policy runs its network once over the 2N rows [s; s₀] (s₀: the features
+//!   with the equilibrium's fixed, by a Mul and an Add) and subtracts the halves before its head.
 //!
 //! Only operators that onnxruntime and tract both implement at opset 17 are used: MatMul, Add,
-//! Sub, Mul, Div, Relu, Tanh, Clip, Cos, Sin, Sqrt, ReduceMean, Cast, Slice, Concat, Shape and
-//! Expand. GELU is written out as the native f32 kernel computes it (the tanh form with Eigen's
+//! Sub, Mul, Div, Relu, Tanh, Clip, Cos, Sin, Sqrt, ReduceMean, Cast, Slice, Concat, Shape,
+//! Reshape and Expand. GELU is written out as the native f32 kernel computes it (the tanh form with Eigen's
 //! rational tanh, [`super::gelu`]) so that every runtime computes the function the agent was
 //! trained and evaluated with. LayerNorm is written out in the order of candle's
 //! `layer_norm_slow` (LayerNormalization itself is opset 17's newest operator; the composition
@@ -130,8 +132,11 @@ pub fn to_onnx(
         }
     });
     let action = match &policy.graph {
-        PolicyGraph::Mlp { net, head } => {
-            let y = g.network(&features, net);
+        PolicyGraph::Mlp { net, head, anchor } => {
+            let y = match anchor {
+                None => g.network(&features, net),
+                Some(anchor) => g.anchored_network(&features, net, anchor),
+            };
             match head {
                 Head::Tanh => g.op("Tanh", &[&y], vec![], "tanh"),
                 Head::TanhOfMean => {
@@ -507,6 +512,30 @@ impl Builder {
     fn network(&mut self, x: &str, net: &Network) -> String {
         let z = self.linear(x, &net.layers[0]);
         self.rest(z, net)
+    }
+
+    /// MLP(s) − MLP(s₀), s₀ = s ⊙ keep + fixed with the anchor's features fixed: one pass of
+    /// the network over the 2N rows [s; s₀], then the halves' difference.
+    fn anchored_network(&mut self, s: &str, net: &Network, anchor: &[(usize, f32)]) -> String {
+        let mut keep = vec![1.0f32; OBS_DIM];
+        let mut fixed = vec![0.0f32; OBS_DIM];
+        for &(i, v) in anchor {
+            keep[i] = 0.0;
+            fixed[i] = v;
+        }
+        let keep = self.f32s(&[1, OBS_DIM as i64], &keep, "anchor_keep");
+        let fixed = self.f32s(&[1, OBS_DIM as i64], &fixed, "anchor_fixed");
+        let kept = self.mul(s, &keep);
+        let s0 = self.add(&kept, &fixed);
+        let both = self.op("Concat", &[s, &s0], vec![attr_int("axis", 0)], "s_s0");
+        let y = self.network(&both, net);
+        let width = net.output_dim() as i64;
+        let pair_shape = self.i64s(&[2, -1, width]);
+        let pair = self.op("Reshape", &[&y, &pair_shape], vec![], "pair");
+        let (first, second) = (self.slice(&pair, 0, 0, 1), self.slice(&pair, 0, 1, 2));
+        let difference = self.op("Sub", &[&first, &second], vec![], "anchored");
+        let rows_shape = self.i64s(&[-1, width]);
+        self.op("Reshape", &[&difference, &rows_shape], vec![], "rows")
     }
 
     /// The MLP from its first layer's pre-activation.

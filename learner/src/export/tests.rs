@@ -339,19 +339,22 @@ fn check_algorithm(name: &str, observation: &str, extra: &[(&str, &str)], seed: 
             "{name}"
         );
     }
-    let eval_difference = report_difference(&native_report, &onnx_report);
-    assert!(
-        eval_difference <= 1e-3,
-        "{name}/{observation}: {eval_difference:e}: {native_report:?} vs {onnx_report:?}"
-    );
     // How sensitive this closed loop is: the native policy with its actions moved by 1e-7
-    // (the size of the runtimes' rounding differences).
+    // (the size of the runtimes' rounding differences). A random policy's closed loop can be
+    // chaotic (spinning gimbals); there the file may differ from the native policy as much as
+    // that nudge does, and no more.
     let mut nudged = Nudged(AlgoPolicy {
         algo: algo.as_mut(),
         rng: seeded(1),
         label: name.into(),
     });
     let sensitivity = report_difference(&native_report, &evaluate(&mut nudged, &options).unwrap());
+    let eval_difference = report_difference(&native_report, &onnx_report);
+    assert!(
+        eval_difference <= 1e-3_f64.max(10.0 * sensitivity),
+        "{name}/{observation}: {eval_difference:e} (±1e-7 moves it {sensitivity:e}): \
+         {native_report:?} vs {onnx_report:?}"
+    );
     Measured {
         random,
         recorded,
@@ -381,12 +384,19 @@ fn every_registry_algorithm_exports_and_tract_computes_its_policy() {
     cases.push(("trqam", "fine-errors", &[]));
     // LayerNorm in a flow policy's velocity network
     cases.push(("trqam", "errors", &[("flow_layer_norm", "true")]));
+    // Policies anchored at rest on the target (one pass over [s; s₀] in the graph)
+    cases.push(("sac", "errors", &[("anchor", "true")]));
+    cases.push(("sac", "fine-errors", &[("anchor", "true")]));
+    cases.push(("parpi", "errors", &[("anchor", "true")]));
     let mut table = vec![];
     for (i, (name, observation, extra)) in cases.into_iter().enumerate() {
         let m = check_algorithm(name, observation, extra, 17 + 2 * i as u64);
         let label = match extra {
             [] => name.to_string(),
-            _ => format!("{name} (flow LayerNorm)"),
+            _ => {
+                let set: Vec<String> = extra.iter().map(|(k, v)| format!("{k}={v}")).collect();
+                format!("{name} ({})", set.join(", "))
+            }
         };
         table.push(format!(
             "| {label} | {observation} | {:.1e} | {:.1e} | {} | {} | {:.1e} |",
@@ -486,6 +496,7 @@ fn layer_norm_networks_export_exactly() {
         graph: PolicyGraph::Mlp {
             net,
             head: Head::TanhOfMean,
+            anchor: None,
         },
     };
     let bytes = to_onnx(&policy, NoiseInput::Optional, &[], 0, "").unwrap();

@@ -302,6 +302,7 @@ impl DeterministicCore {
         Ok(ExportedPolicy::raw(PolicyGraph::Mlp {
             net: Network::from_weights(&self.actor.detached())?,
             head: Head::Tanh,
+            anchor: None,
         }))
     }
 

@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{ensure, invalid, Context, Result};
 use crate::export::ExportedPolicy;
+use crate::features::ERRORS_EQUILIBRIUM;
 use crate::optim::{Adam, AdamConfig};
 use crate::params::ParamStore;
 use crate::replay::Batch;
@@ -48,6 +49,10 @@ pub struct SacConfig {
     pub log_std_max: f64,
     /// Global-norm gradient clipping per network (0 disables it, the SAC default).
     pub grad_clip: f64,
+    /// Anchor the policy at rest on the target: μ(s) = m(s) − m(s₀) with s₀ the features of
+    /// [`crate::features::ERRORS_EQUILIBRIUM`], so that the mean action there is exactly 0 (off
+    /// in SAC; needs the `errors` or `fine-errors` observation).
+    pub anchor: bool,
 }
 
 impl Default for SacConfig {
@@ -69,6 +74,7 @@ impl Default for SacConfig {
             log_std_min: -20.0,
             log_std_max: 2.0,
             grad_clip: 0.0,
+            anchor: false,
         }
     }
 }
@@ -76,7 +82,7 @@ impl Default for SacConfig {
 /// The keys [`SacConfig::set`] accepts.
 pub const SAC_KEYS: &str = "obs_dim, act_dim, hidden (both nets), actor_hidden, critic_hidden, \
 critic_layer_norm, discount (gamma), tau, lr (all three), actor_lr, critic_lr, alpha_lr, init_alpha, \
-auto_alpha, target_entropy (a number or `auto`), log_std_min, log_std_max, grad_clip";
+auto_alpha, target_entropy (a number or `auto`), log_std_min, log_std_max, grad_clip, anchor";
 
 impl SacConfig {
     /// Stores one `key=value` setting (see [`SAC_KEYS`]); validation is at build.
@@ -124,6 +130,7 @@ impl SacConfig {
             "log_std_min" => self.log_std_min = parse_f64(key, value)?,
             "log_std_max" => self.log_std_max = parse_f64(key, value)?,
             "grad_clip" => self.grad_clip = parse_f64(key, value)?,
+            "anchor" => self.anchor = parse_bool(key, value)?,
             _ => return Ok(false),
         }
         Ok(true)
@@ -201,6 +208,10 @@ impl SoftCore {
             (c.log_std_min, c.log_std_max),
             rng,
         )?;
+        let policy = match c.anchor {
+            true => policy.with_anchor(&ERRORS_EQUILIBRIUM)?,
+            false => policy,
+        };
         let critic = TwinCritic::new(
             &format!("{prefix}.critic"),
             c.obs_dim,

@@ -1,9 +1,14 @@
 //! The tanh-Gaussian policy (SAC, ParPI, ParPI's behaviour model) and its stable log-density:
 //! log π(a|s) = Σ_i [log N(u_i; μ_i, σ_i) − 2(log 2 − u_i − softplus(−2u_i))] for a = tanh u.
+//!
+//! Anchored ([`TanhGaussian::with_anchor`]), the mean is μ(s) = m(s) − m(s₀) with m the network's
+//! mean head and s₀ the equilibrium of s (the features a state at rest on its target has,
+//! [`crate::features::ERRORS_EQUILIBRIUM`]), so that tanh μ(s₀) = 0 exactly: the policy's
+//! steady state sits on the target instead of wherever the network's output crosses zero.
 
-use candle_core::{Tensor, D};
+use candle_core::{Device, Tensor, D};
 
-use crate::error::{Context, Result};
+use crate::error::{ensure, Context, Result};
 use crate::export::{Head, Network, PolicyGraph};
 use crate::nn::{Activation, Mlp, MlpConfig, MlpWeights};
 use crate::ops::softplus;
@@ -54,6 +59,49 @@ pub struct TanhGaussian {
     act_dim: usize,
     log_std_min: f64,
     log_std_max: f64,
+    anchor: Option<Anchor>,
+}
+
+/// The map s ↦ s₀ = s ⊙ keep + fixed that sets the equilibrium's features.
+struct Anchor {
+    /// (feature index, value) pairs, as exported.
+    features: Vec<(usize, f32)>,
+    /// `[1, obs_dim]`: 0 at the fixed features, 1 elsewhere.
+    keep: Tensor,
+    /// `[1, obs_dim]`: the fixed values, 0 elsewhere.
+    fixed: Tensor,
+}
+
+impl Anchor {
+    fn new(obs_dim: usize, features: &[(usize, f32)]) -> Result<Anchor> {
+        let mut keep = vec![1.0f32; obs_dim];
+        let mut fixed = vec![0.0f32; obs_dim];
+        for &(i, v) in features {
+            ensure!(
+                i < obs_dim && v.is_finite(),
+                "an anchor fixes feature {i} to {v}, with {obs_dim} features"
+            );
+            keep[i] = 0.0;
+            fixed[i] = v;
+        }
+        let row = |v: Vec<f32>| Tensor::from_vec(v, (1, obs_dim), &Device::Cpu).ctx("anchor");
+        Ok(Anchor {
+            features: features.to_vec(),
+            keep: row(keep)?,
+            fixed: row(fixed)?,
+        })
+    }
+
+    /// s₀ for every row of `s` `[B, obs_dim]`, in its dtype.
+    fn equilibrium(&self, s: &Tensor) -> Result<Tensor> {
+        let (keep, fixed) = (
+            self.keep.to_dtype(s.dtype()).ctx("keep")?,
+            self.fixed.to_dtype(s.dtype()).ctx("fixed")?,
+        );
+        s.broadcast_mul(&keep)
+            .and_then(|t| t.broadcast_add(&fixed))
+            .ctx("s₀ = s ⊙ keep + fixed")
+    }
 }
 
 impl TanhGaussian {
@@ -72,7 +120,14 @@ impl TanhGaussian {
             act_dim,
             log_std_min: log_std_bounds.0,
             log_std_max: log_std_bounds.1,
+            anchor: None,
         })
+    }
+
+    /// The policy anchored at the equilibrium `features` fix (module documentation).
+    pub fn with_anchor(mut self, features: &[(usize, f32)]) -> Result<TanhGaussian> {
+        self.anchor = Some(Anchor::new(self.mlp.detached().input_dim(), features)?);
+        Ok(self)
     }
 
     pub fn mlp(&self) -> &Mlp {
@@ -81,9 +136,26 @@ impl TanhGaussian {
 
     /// (μ, log σ), each `[B, d]`, from weights `w` (tracked or detached).
     pub fn dist(&self, w: &MlpWeights, s: &Tensor) -> Result<(Tensor, Tensor)> {
-        let out = w.forward(s)?;
         let d = self.act_dim;
-        let mu = out.narrow(1, 0, d).ctx("μ")?;
+        let (out, mu) = match &self.anchor {
+            None => {
+                let out = w.forward(s)?;
+                let mu = out.narrow(1, 0, d).ctx("μ")?;
+                (out, mu)
+            }
+            Some(anchor) => {
+                // One pass over [s; s₀]: one product per layer, as many rows as two passes.
+                let rows = s.dim(0).ctx("rows")?;
+                let both = Tensor::cat(&[s, &anchor.equilibrium(s)?], 0).ctx("[s; s₀]")?;
+                let out_both = w.forward(&both)?;
+                let out = out_both.narrow(0, 0, rows).ctx("m(s)")?;
+                let mu = out
+                    .narrow(1, 0, d)
+                    .and_then(|m| m - out_both.narrow(0, rows, rows)?.narrow(1, 0, d)?)
+                    .ctx("μ = m(s) − m(s₀)")?;
+                (out, mu)
+            }
+        };
         let log_std = out
             .narrow(1, d, d)
             .and_then(|l| l.clamp(self.log_std_min, self.log_std_max))
@@ -114,6 +186,7 @@ impl TanhGaussian {
         Ok(PolicyGraph::Mlp {
             net: Network::from_weights(&self.mlp.detached())?,
             head: Head::TanhOfMean,
+            anchor: self.anchor.as_ref().map(|a| a.features.clone()),
         })
     }
 }

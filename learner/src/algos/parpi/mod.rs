@@ -403,6 +403,9 @@ impl AlgoConfig for ParpiConfig {
         if self.offline {
             label.push_str("-brac");
         }
+        if self.sac.anchor {
+            label.push_str("-anchored");
+        }
         label
     }
     fn critics(&self) -> Option<usize> {
