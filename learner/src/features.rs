@@ -55,6 +55,33 @@ pub fn fine_error(sin_e: f64) -> f64 {
 pub const ERRORS_EQUILIBRIUM: [(usize, f32); 6] =
     [(0, 1.0), (1, 0.0), (2, 0.0), (5, 0.0), (6, 1.0), (7, 0.0)];
 
+/// An anchor's map s ↦ s₀ = s ⊙ keep + fixed that sets its (feature index, value) pairs, as the
+/// rows `(keep, fixed)` of `obs_dim` entries: keep is 0 at the set features and 1 elsewhere, fixed
+/// holds their values and 0 elsewhere. The policy, its ONNX graph and its native evaluation all
+/// build s₀ from these rows. [`check_anchor`] first: pairs out of range are skipped here.
+pub fn anchor_masks(obs_dim: usize, features: &[(usize, f32)]) -> (Vec<f32>, Vec<f32>) {
+    let mut keep = vec![1.0f32; obs_dim];
+    let mut fixed = vec![0.0f32; obs_dim];
+    for &(i, v) in features.iter().filter(|(i, _)| *i < obs_dim) {
+        keep[i] = 0.0;
+        fixed[i] = v;
+    }
+    (keep, fixed)
+}
+
+/// An anchor's pairs must name features `0..obs_dim` and finite values.
+pub fn check_anchor(obs_dim: usize, features: &[(usize, f32)]) -> Result<()> {
+    match features
+        .iter()
+        .find(|(i, v)| *i >= obs_dim || !v.is_finite())
+    {
+        Some((i, v)) => Err(invalid(format!(
+            "the anchor fixes feature {i} to {v} (features 0..{obs_dim}, finite values)"
+        ))),
+        None => Ok(()),
+    }
+}
+
 /// Which features an agent's networks see.
 ///
 /// The default is [`Observation::Errors`]: on the gyroscope it is the difference between not

@@ -9,7 +9,8 @@
 //! 1. critic: y = r + γ(1 − terminal)(min_j Q̄_j(s′, ã′) − α log π(ã′|s′)), ã′ ~ π(·|s′);
 //!    L_Q = Σ_j mean (Q_j(s, a) − y)² (spec §0: every member regressed to the same y);
 //! 2. policy: L_π = mean (α log π(a_π|s) − min_j Q_j(s, a_π)), a_π = tanh(μ + σ ε) with its graph
-//!    (the critic's weights detached: only φ is stepped);
+//!    (the critic's weights detached: only φ is stepped); with `smoothness` λ_T > 0, plus CAPS's
+//!    temporal term λ_T · mean ‖tanh μ(s) − tanh μ(s′)‖ (`SoftCore::temporal_smoothness`);
 //! 3. temperature: L_α = −log α · (mean sg(log π(a_π|s)) + H̄), H̄ = −dim A by default;
 //! 4. Polyak: Q̄ ← τ Q + (1 − τ) Q̄.
 //!
@@ -103,16 +104,23 @@ impl Algorithm for Sac {
             let eps = pi_eps.narrow(0, start, len).ctx("a_π noise rows")?;
             let pi = core.sample_tracked_with(&s, &eps)?;
             let q_pi = core.critic().min_q(&s, &pi.a)?;
-            let loss = (&pi.log_prob * alpha)
+            let mut loss = (&pi.log_prob * alpha)
                 .and_then(|l| l - q_pi)
                 .and_then(|l| l.mean_all())
                 .ctx("L_π")?;
+            let mut distance = 0.0;
+            let s2 = bt.s2.narrow(0, start, len).ctx("next-state rows")?;
+            if let Some((term, d)) = core.temporal_smoothness(&s, &s2)? {
+                loss = (loss + term).ctx("L_π + λ_T · D")?;
+                distance = d;
+            }
             let mean_log_prob = scalar(&pi.log_prob.mean_all().ctx("mean log π")?)?;
             let grads = loss.backward().ctx("backward of L_π")?;
-            Ok((grads, scalar(&loss)?, mean_log_prob))
+            Ok((grads, scalar(&loss)?, mean_log_prob, distance))
         })?;
         let (actor_value, mean_log_prob) =
             (lane_mean(&policy, |p| p.1), lane_mean(&policy, |p| p.2));
+        let action_change = lane_mean(&policy, |p| p.3);
         let grads = merge_lane_grads(
             policy.iter().map(|(rows, p)| (*rows, &p.0)),
             &[core.policy_store()],
@@ -122,7 +130,7 @@ impl Algorithm for Sac {
         self.core.temperature_step(mean_log_prob)?;
         self.core.polyak()?;
         self.updates += 1;
-        Ok(vec![
+        let mut metrics = vec![
             ("train/critic_loss".into(), critic_loss),
             ("train/actor_loss".into(), actor_value),
             ("train/q_mean".into(), q_mean),
@@ -132,7 +140,11 @@ impl Algorithm for Sac {
                 "train/nonfinite_grads".into(),
                 (skip_q as u8 + skip_pi as u8) as f64,
             ),
-        ])
+        ];
+        if self.core.config().smoothness > 0.0 {
+            metrics.push(("train/action_change".into(), action_change));
+        }
+        Ok(metrics)
     }
 
     fn act(
@@ -178,10 +190,7 @@ impl AlgoConfig for SacConfig {
         Some(2)
     }
     fn variant(&self) -> String {
-        match self.anchor {
-            true => "-anchored".into(),
-            false => String::new(),
-        }
+        self.policy_variant()
     }
 }
 
@@ -398,6 +407,90 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         anchored.save(d.path()).unwrap();
         assert!(plain.load(d.path()).is_err());
+    }
+
+    #[test]
+    fn the_smoothness_term_is_caps_temporal_distance_and_smooths_the_policy() {
+        let config = |smoothness| SacConfig {
+            actor_hidden: vec![16, 16],
+            critic_hidden: vec![16, 16],
+            anchor: true,
+            smoothness,
+            actor_lr: 1e-2,
+            ..SacConfig::default()
+        };
+        let act = |algo: &mut Sac, s: &Tensor| {
+            let s: Vec<f32> = s.flatten_all().unwrap().to_vec1().unwrap();
+            let mut a = vec![0.0f32; s.len() / OBS_DIM * ACT_DIM];
+            algo.act(&s, &mut a, &mut seeded(0), false).unwrap();
+            a
+        };
+        // D = mean ‖tanh μ(s) − tanh μ(s′)‖ from the deterministic actions; the term is λ_T · D.
+        let mut smooth = Sac::new(config(100.0), &mut seeded(6)).unwrap();
+        let batch = random_batch(32, OBS_DIM, ACT_DIM, &mut seeded(8));
+        let distance = |algo: &mut Sac| {
+            let (a, a2) = (
+                act(algo, &batch.observations),
+                act(algo, &batch.next_observations),
+            );
+            let rows = a.chunks(ACT_DIM).zip(a2.chunks(ACT_DIM));
+            rows.map(|(x, y)| {
+                let sq: f64 = x
+                    .iter()
+                    .zip(y)
+                    .map(|(p, q)| (*p as f64 - *q as f64).powi(2))
+                    .sum();
+                (sq + 1e-12).sqrt()
+            })
+            .sum::<f64>()
+                / 32.0
+        };
+        let want = distance(&mut smooth);
+        let bt = smooth.core().tensors(&batch).unwrap();
+        let (term, d) = smooth
+            .core()
+            .temporal_smoothness(&bt.s, &bt.s2)
+            .unwrap()
+            .unwrap();
+        assert!((d - want).abs() < 1e-5 * want, "{d} vs {want}");
+        assert!((scalar(&term).unwrap() - 100.0 * want).abs() < 1e-3 * want);
+        // Off, there is no term, and nothing is drawn for it: the same seed, the same weights.
+        let mut plain = Sac::new(config(0.0), &mut seeded(6)).unwrap();
+        assert!(plain
+            .core()
+            .temporal_smoothness(&bt.s, &bt.s2)
+            .unwrap()
+            .is_none());
+        assert_eq!(distance(&mut plain), want);
+        // Trained on the same batches (with a weight that dominates L_π), the smooth policy's
+        // actions change less from s to s′: less than half its start and half the plain policy's.
+        let mut rng = (seeded(11), seeded(11));
+        for _ in 0..40 {
+            let b = random_batch(32, OBS_DIM, ACT_DIM, &mut seeded(8));
+            let m = smooth.update(&b, &mut rng.0).unwrap();
+            assert!(m
+                .iter()
+                .any(|(k, v)| k == "train/action_change" && v.is_finite()));
+            let m = plain.update(&b, &mut rng.1).unwrap();
+            assert!(m.iter().all(|(k, _)| k != "train/action_change"));
+        }
+        let (smoothed, unsmoothed) = (distance(&mut smooth), distance(&mut plain));
+        assert!(
+            smoothed < 0.5 * want && smoothed < 0.5 * unsmoothed,
+            "{smoothed} against {want} at the start and {unsmoothed} unsmoothed"
+        );
+        // Resume is exact; the weight is part of the configuration a checkpoint must match.
+        let mut b = Sac::new(config(100.0), &mut seeded(2)).unwrap();
+        check_resume(&mut smooth, &mut b, OBS_DIM, ACT_DIM, 2, 2);
+        let d = tempfile::tempdir().unwrap();
+        smooth.save(d.path()).unwrap();
+        assert!(plain.load(d.path()).is_err());
+        assert_eq!(config(0.5).variant(), "-anchored-smooth0.5");
+        for bad in ["-1", "NaN", "inf"] {
+            let mut c = config(0.0);
+            c.set("smoothness", bad).unwrap();
+            assert!(c.validate().is_err(), "{bad}");
+        }
     }
 
     #[test]

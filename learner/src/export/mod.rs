@@ -291,11 +291,8 @@ impl ExportedPolicy {
         match &self.graph {
             PolicyGraph::Mlp { net, head, anchor } => {
                 check_io(net, OBS_DIM, "the policy network")?;
-                for &(i, v) in anchor.iter().flatten() {
-                    ensure!(
-                        i < OBS_DIM && v.is_finite(),
-                        "the anchor fixes feature {i} to {v} (features 0..{OBS_DIM}, finite values)"
-                    );
+                if let Some(anchor) = anchor {
+                    crate::features::check_anchor(OBS_DIM, anchor)?;
                 }
                 let expected = match head {
                     Head::TanhOfMean => 2 * ACT_DIM,
@@ -357,10 +354,11 @@ impl ExportedPolicy {
             PolicyGraph::Mlp { net, head, anchor } => {
                 let mut out = net.forward(&s, n);
                 if let Some(anchor) = anchor {
+                    let (keep, fixed) = crate::features::anchor_masks(OBS_DIM, anchor);
                     let mut s0 = s.clone();
                     for row in s0.chunks_exact_mut(OBS_DIM) {
-                        for &(i, v) in anchor {
-                            row[i] = v;
+                        for ((x, k), f) in row.iter_mut().zip(&keep).zip(&fixed) {
+                            *x = *x * k + f;
                         }
                     }
                     for (y, y0) in out.iter_mut().zip(net.forward(&s0, n)) {

@@ -517,12 +517,7 @@ impl Builder {
     /// MLP(s) − MLP(s₀), s₀ = s ⊙ keep + fixed with the anchor's features fixed: one pass of
     /// the network over the 2N rows [s; s₀], then the halves' difference.
     fn anchored_network(&mut self, s: &str, net: &Network, anchor: &[(usize, f32)]) -> String {
-        let mut keep = vec![1.0f32; OBS_DIM];
-        let mut fixed = vec![0.0f32; OBS_DIM];
-        for &(i, v) in anchor {
-            keep[i] = 0.0;
-            fixed[i] = v;
-        }
+        let (keep, fixed) = crate::features::anchor_masks(OBS_DIM, anchor);
         let keep = self.f32s(&[1, OBS_DIM as i64], &keep, "anchor_keep");
         let fixed = self.f32s(&[1, OBS_DIM as i64], &fixed, "anchor_fixed");
         let kept = self.mul(s, &keep);

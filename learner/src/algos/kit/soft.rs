@@ -53,6 +53,11 @@ pub struct SacConfig {
     /// [`crate::features::ERRORS_EQUILIBRIUM`], so that the mean action there is exactly 0 (off
     /// in SAC; needs the `errors` or `fine-errors` observation).
     pub anchor: bool,
+    /// CAPS's temporal smoothness weight λ_T (Mysore et al., 2021): L_π gains
+    /// λ_T · mean ‖tanh μ(s) − tanh μ(s′)‖ over the batch's transitions, so that the deterministic
+    /// action changes little from one control step to the next, which is what the evaluation's
+    /// control variation measures (0, the default, leaves the loss as it is).
+    pub smoothness: f64,
 }
 
 impl Default for SacConfig {
@@ -75,6 +80,7 @@ impl Default for SacConfig {
             log_std_max: 2.0,
             grad_clip: 0.0,
             anchor: false,
+            smoothness: 0.0,
         }
     }
 }
@@ -82,7 +88,7 @@ impl Default for SacConfig {
 /// The keys [`SacConfig::set`] accepts.
 pub const SAC_KEYS: &str = "obs_dim, act_dim, hidden (both nets), actor_hidden, critic_hidden, \
 critic_layer_norm, discount (gamma), tau, lr (all three), actor_lr, critic_lr, alpha_lr, init_alpha, \
-auto_alpha, target_entropy (a number or `auto`), log_std_min, log_std_max, grad_clip, anchor";
+auto_alpha, target_entropy (a number or `auto`), log_std_min, log_std_max, grad_clip, anchor, smoothness";
 
 impl SacConfig {
     /// Stores one `key=value` setting (see [`SAC_KEYS`]); validation is at build.
@@ -131,6 +137,7 @@ impl SacConfig {
             "log_std_max" => self.log_std_max = parse_f64(key, value)?,
             "grad_clip" => self.grad_clip = parse_f64(key, value)?,
             "anchor" => self.anchor = parse_bool(key, value)?,
+            "smoothness" => self.smoothness = parse_f64(key, value)?,
             _ => return Ok(false),
         }
         Ok(true)
@@ -168,7 +175,24 @@ impl SacConfig {
             "grad_clip must be ≥ 0, got {}",
             self.grad_clip
         );
+        ensure!(
+            self.smoothness.is_finite() && self.smoothness >= 0.0,
+            "smoothness must be ≥ 0, got {}",
+            self.smoothness
+        );
         Ok(())
+    }
+
+    /// The comparison label's suffix for the policy's options: `-anchored`, `-smooth{λ_T}`.
+    pub fn policy_variant(&self) -> String {
+        let mut label = String::new();
+        if self.anchor {
+            label.push_str("-anchored");
+        }
+        if self.smoothness != 0.0 {
+            label.push_str(&format!("-smooth{}", self.smoothness));
+        }
+        label
     }
 
     /// H̄: the configured target or −dim A.
@@ -292,6 +316,39 @@ impl SoftCore {
     /// policy weights.
     pub(crate) fn sample_tracked_with(&self, s: &Tensor, eps: &Tensor) -> Result<PolicySample> {
         self.policy.sample(&self.policy.mlp().weights(), s, eps)
+    }
+
+    /// CAPS's temporal term through the tracked policy weights: (λ_T · D, D) with
+    /// D = mean ‖tanh μ(s) − tanh μ(s′)‖ over the rows, or `None` when λ_T = 0. The norm is
+    /// √(‖·‖² + 10⁻¹²): an anchored policy rests where both actions are exactly 0, and the plain
+    /// norm has no gradient there.
+    pub(crate) fn temporal_smoothness(
+        &self,
+        s: &Tensor,
+        s2: &Tensor,
+    ) -> Result<Option<(Tensor, f64)>> {
+        let weight = self.config.smoothness;
+        if weight == 0.0 {
+            return Ok(None);
+        }
+        let rows = s.dim(0).ctx("rows")?;
+        let both = Tensor::cat(&[s, s2], 0).ctx("[s; s′]")?;
+        let a = self
+            .policy
+            .mean_action(&self.policy.mlp().weights(), &both)?;
+        let distance = a
+            .narrow(0, 0, rows)
+            .and_then(|a0| a0 - a.narrow(0, rows, rows)?)
+            .and_then(|d| {
+                d.sqr()?
+                    .sum_keepdim(1)?
+                    .affine(1.0, 1e-12)?
+                    .sqrt()?
+                    .mean_all()
+            })
+            .ctx("mean ‖tanh μ(s) − tanh μ(s′)‖")?;
+        let value = scalar(&distance)?;
+        Ok(Some(((distance * weight).ctx("λ_T · D")?, value)))
     }
 
     /// A draw from π(·|s) with no graph.

@@ -8,7 +8,7 @@
 
 use candle_core::{Device, Tensor, D};
 
-use crate::error::{ensure, Context, Result};
+use crate::error::{Context, Result};
 use crate::export::{Head, Network, PolicyGraph};
 use crate::nn::{Activation, Mlp, MlpConfig, MlpWeights};
 use crate::ops::softplus;
@@ -74,16 +74,8 @@ struct Anchor {
 
 impl Anchor {
     fn new(obs_dim: usize, features: &[(usize, f32)]) -> Result<Anchor> {
-        let mut keep = vec![1.0f32; obs_dim];
-        let mut fixed = vec![0.0f32; obs_dim];
-        for &(i, v) in features {
-            ensure!(
-                i < obs_dim && v.is_finite(),
-                "an anchor fixes feature {i} to {v}, with {obs_dim} features"
-            );
-            keep[i] = 0.0;
-            fixed[i] = v;
-        }
+        crate::features::check_anchor(obs_dim, features)?;
+        let (keep, fixed) = crate::features::anchor_masks(obs_dim, features);
         let row = |v: Vec<f32>| Tensor::from_vec(v, (1, obs_dim), &Device::Cpu).ctx("anchor");
         Ok(Anchor {
             features: features.to_vec(),

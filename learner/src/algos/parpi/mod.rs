@@ -20,7 +20,8 @@
 //! 4. one discriminator step on x_π = (s, sg a_π) against x′ = (s, a′) ([`Discrepancy`] lists
 //!    the losses);
 //! 5. policy step on L_π = α·mean log π(a_π|s) + L_adv, the gradient of L_adv reaching a_π
-//!    through f_ω (whose weights are not stepped here);
+//!    through f_ω (whose weights are not stepped here), plus CAPS's temporal term with
+//!    `smoothness` λ_T > 0 (as in SAC);
 //! 6. temperature step (entropy target −d) and Polyak update of Q̄.
 //!
 //! # Offline (`offline=true`): the behaviour-regularized variant
@@ -403,9 +404,7 @@ impl AlgoConfig for ParpiConfig {
         if self.offline {
             label.push_str("-brac");
         }
-        if self.sac.anchor {
-            label.push_str("-anchored");
-        }
+        label.push_str(&self.sac.policy_variant());
         label
     }
     fn critics(&self) -> Option<usize> {
@@ -657,7 +656,11 @@ impl Algorithm for Parpi {
         let log_pi = pi.log_prob.mean_all().ctx("mean log π")?;
         let mean_log_prob = scalar(&log_pi)?;
         let adv_value = scalar(&adv)?;
-        let actor_loss = ((log_pi * alpha)? + adv).ctx("L_π")?;
+        let mut actor_loss = ((log_pi * alpha)? + adv).ctx("L_π")?;
+        let smoothness = self.core.temporal_smoothness(&bt.s, &bt.s2)?;
+        if let Some((term, _)) = &smoothness {
+            actor_loss = (actor_loss + term).ctx("L_π + λ_T · D")?;
+        }
         let actor_value = scalar(&actor_loss)?;
         let skip_pi = self.core.policy_step(&actor_loss)?;
         // 6. temperature, Polyak
@@ -682,6 +685,9 @@ impl Algorithm for Parpi {
                 (skip_q as u8 + skip_pi as u8) as f64,
             ),
         ]);
+        if let Some((_, distance)) = smoothness {
+            metrics.push(("train/action_change".into(), distance));
+        }
         Ok(metrics)
     }
 
@@ -1287,6 +1293,26 @@ mod tests {
 
     /// Every variant runs, reports the spec's telemetry, and its Langevin particles improve on
     /// the policy's samples under Q (online, on a learned bandit critic).
+    /// With `smoothness`, CAPS's temporal term joins L_π: the update reports the distance D of
+    /// the policy it steps (the critic's and discriminator's steps leave the policy as it is).
+    #[test]
+    fn smoothness_joins_the_policy_loss() {
+        let mut c = small(CriticKind::Sac, Discrepancy::Jsd, false);
+        c.sac.smoothness = 1.5;
+        assert!(c.variant().ends_with("-smooth1.5"), "{}", c.variant());
+        let mut p = Parpi::new(c, &mut seeded(3)).unwrap();
+        let batch = super::super::kit::testkit::random_batch(32, OBS_DIM, ACT_DIM, &mut seeded(4));
+        let bt = p.core.tensors(&batch).unwrap();
+        let (term, d) = p.core.temporal_smoothness(&bt.s, &bt.s2).unwrap().unwrap();
+        assert!(d > 0.0 && (term.to_scalar::<f32>().unwrap() as f64 - 1.5 * d).abs() < 1e-5);
+        let metrics = p.update(&batch, &mut seeded(5)).unwrap();
+        let reported = metrics.iter().find(|(k, _)| k == "train/action_change");
+        assert!(
+            reported.is_some_and(|(_, v)| (v - d).abs() < 1e-6),
+            "{reported:?} vs {d}"
+        );
+    }
+
     #[test]
     fn updates_report_telemetry_and_particles_gain_q() {
         let m = [0.3, -0.2];
