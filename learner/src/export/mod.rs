@@ -501,9 +501,8 @@ impl SplitFlow {
     }
 }
 
-/// The f32 GELU of [`crate::ops::gelu`], constant for constant: the tanh form
-// The exported GELU is `ops`' f32 GELU (its constants are the graph's); a test holds the graph
-// to `ops::gelu` bit for bit.
+// The evaluator's GELU is `ops`' f32 GELU (its constants are the graph's); a test holds it to
+// `ops::gelu` bit for bit.
 pub(crate) use crate::ops::{gelu_constants, gelu_f32 as gelu};
 
 /// LayerNorm in the order of `candle_nn::ops::layer_norm_slow` (and of the graph).

@@ -19,8 +19,9 @@
 //! Only operators that onnxruntime and tract both implement at opset 17 are used: MatMul, Add,
 //! Sub, Mul, Div, Relu, Tanh, Clip, Cos, Sin, Sqrt, ReduceMean, Cast, Slice, Concat, Shape,
 //! Reshape and Expand. GELU is written out as the native f32 kernel computes it (the tanh form with Eigen's
-//! rational tanh, [`super::gelu`]) so that every runtime computes the function the agent was
-//! trained and evaluated with. LayerNorm is written out in the order of candle's
+//! rational tanh, [`super::gelu`], in the same grouping) so that every runtime computes the
+//! function the agent was trained and evaluated with, not its own tanh — up to rounding: each of
+//! the kernel's fused multiply-adds is a Mul and an Add here. LayerNorm is written out in the order of candle's
 //! `layer_norm_slow` (LayerNormalization itself is opset 17's newest operator; the composition
 //! needs nothing new from a runtime). The flow is unrolled, K blocks, with the velocity field's
 //! first layer split by input ([`super::SplitFlow`]). Every tensor is float except the double
@@ -470,8 +471,10 @@ impl Builder {
         }
     }
 
-    /// 0.5·x·(1 + tanh_r(c·x·(1 + a·x·x))), each product and sum in the order of the native
-    /// kernel (so the f32 results agree operation for operation).
+    /// 0.5·x·(1 + tanh_r(c·x·(1 + a·x²))) in the native kernel's operations and grouping
+    /// (Estrin's scheme for tanh_r's polynomials), each of its fused multiply-adds a Mul and an
+    /// Add here (opset 17 has no FMA): the runtimes round twice where the native kernel rounds
+    /// once, ≈ 1 ulp per step.
     fn gelu(&mut self, x: &str) -> String {
         use gelu_constants::{A, C, CLAMP, P, Q};
         let (c, a, one, half) = (
@@ -480,32 +483,40 @@ impl Builder {
             self.scalar(1.0),
             self.scalar(0.5),
         );
+        let fma = |g: &mut Builder, x: &str, y: &str, z: &str| {
+            let prod = g.mul(x, y);
+            g.add(&prod, z)
+        };
         let cx = self.mul(&c, x);
-        let ax = self.mul(&a, x);
-        let axx = self.mul(&ax, x);
-        let inner = self.add(&one, &axx);
+        let xx = self.mul(x, x);
+        let inner = fma(self, &a, &xx, &one);
         let u = self.mul(&cx, &inner);
         // tanh_r(u) = u'·p(u'²)/q(u'²), u' = clip(u, ±CLAMP)
         let (lo, hi) = (self.scalar(-CLAMP), self.scalar(CLAMP));
         let u = self.op("Clip", &[&u, &lo, &hi], vec![], "clamp");
         let u2 = self.mul(&u, &u);
-        let horner = |g: &mut Builder, coefficients: &[f32]| {
-            let last = coefficients.len() - 1;
-            let mut acc = g.scalar(coefficients[last]);
-            for &k in coefficients[..last].iter().rev() {
-                let prod = g.mul(&acc, &u2);
-                let k = g.scalar(k);
-                acc = g.add(&prod, &k);
-            }
-            acc
+        let u4 = self.mul(&u2, &u2);
+        let u8 = self.mul(&u4, &u4);
+        // k1·u² + k0
+        let pair = |g: &mut Builder, k1: f32, k0: f32| {
+            let (k1, k0) = (g.scalar(k1), g.scalar(k0));
+            fma(g, &k1, &u2, &k0)
         };
-        let p = horner(self, &P);
-        let q = horner(self, &Q);
+        let (p01, p23, p45) = (
+            pair(self, P[1], P[0]),
+            pair(self, P[3], P[2]),
+            pair(self, P[5], P[4]),
+        );
+        let p03 = fma(self, &p23, &u4, &p01);
+        let p6 = self.scalar(P[6]);
+        let p46 = fma(self, &p6, &u4, &p45);
+        let p = fma(self, &p46, &u8, &p03);
+        let (q01, q23) = (pair(self, Q[1], Q[0]), pair(self, Q[3], Q[2]));
+        let q = fma(self, &q23, &u4, &q01);
         let up = self.mul(&u, &p);
         let t = self.op("Div", &[&up, &q], vec![], "tanh");
         let hx = self.mul(&half, x);
-        let one_t = self.add(&one, &t);
-        self.mul(&hx, &one_t)
+        fma(self, &hx, &t, &hx)
     }
 
     /// The MLP on `x`.
