@@ -8,6 +8,7 @@
 //! | [`error`] | the error type; every failure says what was being done |
 //! | [`rng`] | seeded random tensors from the run's RNG ([`rng::RunRng`]) |
 //! | [`ops`] | elementwise ops candle lacks: exact fused GELU backward, stable softplus |
+//! | [`norm`] | LayerNorm for the hand-written passes: candle's `layer_norm_slow` bit for bit, one pass per row |
 //! | [`params`] | [`ParamStore`]: named, ordered candle `Var`s; save/restore, deep copies for targets |
 //! | [`nn`] | [`Mlp`] and ensembles: init, tracked/detached forward, hand-written input VJP, aggregation |
 //! | [`optim`] | [`Adam`] with exact state save/restore, global-norm clipping, Polyak updates |
@@ -46,6 +47,7 @@ pub mod flow;
 pub mod gemm;
 mod io;
 pub mod nn;
+pub mod norm;
 pub mod ops;
 pub mod optim;
 pub mod params;

@@ -44,12 +44,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{ensure, invalid, Context, Result};
 use crate::gemm;
+use crate::norm;
 use crate::ops;
 use crate::params::ParamStore;
 use crate::rng::tensor_from_f64;
 
-/// Epsilon of every LayerNorm (PyTorch's default).
-pub const LAYER_NORM_EPS: f32 = 1e-5;
+pub use crate::norm::LAYER_NORM_EPS;
 
 /// Hidden-layer nonlinearity.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -542,37 +542,6 @@ fn activate_backward(slope: &Tensor, grad: &Tensor) -> Result<Tensor> {
     grad.mul(slope).ctx("reverse pass through the activation")
 }
 
-/// LayerNorm over the last axis with the operations of `candle_nn::ops::layer_norm_slow`, in the
-/// same order (so the values agree bit for bit), also returning x̂ and 1/√(var + eps).
-fn layer_norm_taped(
-    x: &Tensor,
-    scale: &Tensor,
-    bias: &Tensor,
-) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
-    let h = x.dim(D::Minus1)? as f64;
-    let xc = x.broadcast_sub(&(x.sum_keepdim(D::Minus1)? / h)?)?;
-    let var = (xc.sqr()?.sum_keepdim(D::Minus1)? / h)?;
-    let std = (var + LAYER_NORM_EPS as f64)?.sqrt()?;
-    let xhat = xc.broadcast_div(&std)?;
-    let y = xhat.broadcast_mul(scale)?.broadcast_add(bias)?;
-    Ok((y, xhat, std.recip()?))
-}
-
-/// Backward of LayerNorm with respect to its input: (1/σ)·(ĝ − mean ĝ − x̂·mean(ĝ ⊙ x̂)), ĝ = g ⊙ γ.
-fn layer_norm_backward(
-    g: &Tensor,
-    xhat: &Tensor,
-    inv_std: &Tensor,
-    scale: &Tensor,
-) -> candle_core::Result<Tensor> {
-    let gh = g.broadcast_mul(scale)?;
-    let m1 = gh.mean_keepdim(D::Minus1)?;
-    let m2 = (&gh * xhat)?.mean_keepdim(D::Minus1)?;
-    gh.broadcast_sub(&m1)?
-        .sub(&xhat.broadcast_mul(&m2)?)?
-        .broadcast_mul(inv_std)
-}
-
 impl MlpWeights {
     pub fn members(&self) -> Option<usize> {
         self.members
@@ -701,8 +670,9 @@ impl MlpWeights {
             }
             let a = activate(&z, self.activation)?;
             h = match &l.ln {
-                Some((s, b)) => candle_nn::ops::layer_norm_slow(&a, s, b, LAYER_NORM_EPS)
-                    .with_ctx(|| format!("layer norm {i}"))?,
+                Some((s, b)) => {
+                    norm::layer_norm(&a, s, b).with_ctx(|| format!("layer norm {i}"))?
+                }
                 None => a,
             };
         }
@@ -734,7 +704,7 @@ impl MlpWeights {
             match &l.ln {
                 Some((s, b)) => {
                     let (out, xhat, inv) =
-                        layer_norm_taped(&a, s, b).with_ctx(|| format!("layer norm {i}"))?;
+                        norm::layer_norm_taped(&a, s, b).with_ctx(|| format!("layer norm {i}"))?;
                     tape.push(HiddenTape {
                         slope,
                         ln: Some((xhat, inv)),
@@ -759,7 +729,7 @@ impl MlpWeights {
             gemm::matmul(cotangent, &wt(last)?).ctx("reverse pass through the output layer")?;
         for i in (0..last).rev() {
             if let (Some((xhat, inv)), Some((s, _))) = (&tape[i].ln, &self.layers[i].ln) {
-                g = layer_norm_backward(&g, xhat, inv, s)
+                g = norm::layer_norm_backward(&g, xhat, inv, s)
                     .with_ctx(|| format!("reverse pass through layer norm {i}"))?;
             }
             g = activate_backward(&tape[i].slope, &g)?;
@@ -791,7 +761,7 @@ impl MlpWeights {
             h = match &l.ln {
                 Some((s, b)) => {
                     let (out, xhat, inv) =
-                        layer_norm_taped(&a, s, b).with_ctx(|| format!("layer norm {i}"))?;
+                        norm::layer_norm_taped(&a, s, b).with_ctx(|| format!("layer norm {i}"))?;
                     hidden.push(HiddenTape {
                         slope,
                         ln: Some((xhat, inv)),
@@ -844,7 +814,7 @@ impl MlpWeights {
                     let gs = column_sums(&(&g * xhat).ctx("layer-norm scale gradient")?)?;
                     let gb = column_sums(&g)?;
                     ln = Some((gs, gb));
-                    g = layer_norm_backward(&g, xhat, inv, s)
+                    g = norm::layer_norm_backward(&g, xhat, inv, s)
                         .with_ctx(|| format!("reverse pass through layer norm {i}"))?;
                 }
                 g = activate_backward(&tape.hidden[i].slope, &g)?;
@@ -1201,12 +1171,12 @@ mod tests {
             .collect();
         close(&g, &fd, 1e-7, "layer_norm_slow autograd vs fd");
         // The hand-written backward agrees too, and its forward is bitwise the same.
-        let (yt, xhat, inv) = layer_norm_taped(&x, &s, &b).unwrap();
+        let (yt, xhat, inv) = norm::layer_norm_taped(&x, &s, &b).unwrap();
         assert_eq!(
             vec_f64(&yt),
             vec_f64(&candle_nn::ops::layer_norm_slow(&x, &s, &b, LAYER_NORM_EPS).unwrap())
         );
-        let gm = vec_f64(&layer_norm_backward(&c, &xhat, &inv, &s).unwrap());
+        let gm = vec_f64(&norm::layer_norm_backward(&c, &xhat, &inv, &s).unwrap());
         close(&gm, &fd, 1e-7, "layer norm manual backward vs fd");
     }
 

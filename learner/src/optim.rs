@@ -74,6 +74,82 @@ struct Slot {
     v: Tensor,
 }
 
+/// One Adam step of one parameter in candle's tensor operations: (θ, m, v) after the step.
+fn composed_adam(
+    c: &AdamConfig,
+    bc1: f64,
+    bc2: f64,
+    param: &Tensor,
+    g: Option<&Tensor>,
+    m: &Tensor,
+    v: &Tensor,
+) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
+    let (m, v) = match g {
+        Some(g) => (
+            ((m * c.beta1)? + (g * (1.0 - c.beta1))?)?,
+            ((v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?,
+        ),
+        None => ((m * c.beta1)?, (v * c.beta2)?),
+    };
+    let denom = ((v.sqrt()? / bc2.sqrt())? + c.eps)?;
+    let update = (m.div(&denom)? * (c.lr / bc1))?;
+    Ok((param.sub(&update)?, m, v))
+}
+
+/// [`composed_adam`] with a gradient in one pass over f32 CPU tensors, operation for operation
+/// (candle's `t * a`, `t / a` and `t + a` by a scalar are `t·f32(mul) + f32(add)`): the same
+/// bits, without a dozen passes and allocations per parameter. `None` where the tensors are of
+/// another kind.
+fn fused_adam(
+    c: &AdamConfig,
+    bc1: f64,
+    bc2: f64,
+    param: &Tensor,
+    g: &Tensor,
+    m: &Tensor,
+    v: &Tensor,
+) -> candle_core::Result<Option<(Tensor, Tensor, Tensor)>> {
+    use candle_core::{CpuStorage, Storage};
+    let all = [param, g, m, v];
+    if !all
+        .iter()
+        .all(|t| t.dtype() == DType::F32 && t.device().is_cpu() && t.is_contiguous())
+    {
+        return Ok(None);
+    }
+    let guards: Vec<_> = all.iter().map(|t| t.storage_and_layout()).collect();
+    let mut slices = Vec::with_capacity(4);
+    for (storage, layout) in &guards {
+        let (Storage::Cpu(CpuStorage::F32(data)), Some((start, end))) =
+            (&**storage, layout.contiguous_offsets())
+        else {
+            return Ok(None);
+        };
+        slices.push(&data[start..end]);
+    }
+    let [p0, g, m0, v0] = [slices[0], slices[1], slices[2], slices[3]];
+    let f = |x: f64| x as f32;
+    let (b1, one_b1, b2, one_b2) = (f(c.beta1), f(1.0 - c.beta1), f(c.beta2), f(1.0 - c.beta2));
+    let (inv_sqrt_bc2, eps, step) = (f(1.0 / bc2.sqrt()), f(c.eps), f(c.lr / bc1));
+    let n = p0.len();
+    let (mut p, mut m, mut v) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
+    let outputs = p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut());
+    let inputs = p0.iter().zip(g).zip(m0).zip(v0);
+    // Written element by element into sized buffers, so the loop vectorizes (√ and ÷ too).
+    for (((p, m), v), (((&p0, &g), &m0), &v0)) in outputs.zip(inputs) {
+        *m = (m0 * b1 + 0.0) + (g * one_b1 + 0.0);
+        *v = (v0 * b2 + 0.0) + ((g * g) * one_b2 + 0.0);
+        let denom = (v.sqrt() * inv_sqrt_bc2 + 0.0) * 1.0 + eps;
+        *p = p0 - ((*m / denom) * step + 0.0);
+    }
+    let (shape, dev) = (param.shape(), param.device());
+    Ok(Some((
+        Tensor::from_vec(p, shape, dev)?,
+        Tensor::from_vec(m, shape, dev)?,
+        Tensor::from_vec(v, shape, dev)?,
+    )))
+}
+
 /// Adam over the parameters of one store.
 pub struct Adam {
     config: AdamConfig,
@@ -127,18 +203,12 @@ impl Adam {
 
     /// One Adam step from the gradients in `grads`.
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
-        let AdamConfig {
-            lr,
-            beta1,
-            beta2,
-            eps,
-        } = self.config;
         let t = self.step + 1;
-        let bc1 = 1.0 - beta1.powf(t as f64);
-        let bc2 = 1.0 - beta2.powf(t as f64);
+        let bc1 = 1.0 - self.config.beta1.powf(t as f64);
+        let bc2 = 1.0 - self.config.beta2.powf(t as f64);
         for s in &mut self.slots {
             let name = &s.name;
-            let (m, v) = match grads.get(s.param.as_tensor()) {
+            let g = match grads.get(s.param.as_tensor()) {
                 Some(g) => {
                     ensure!(
                         g.dims() == s.param.dims(),
@@ -149,25 +219,32 @@ impl Adam {
                     // A variable's gradient from candle's backward still carries the op graph of
                     // the step that produced it (candle detaches only non-variable nodes); moments
                     // built from it would chain every step's graph and never free them.
-                    let g = g
-                        .detach()
-                        .to_dtype(s.m.dtype())
-                        .with_ctx(|| format!("gradient of `{name}`"))?;
-                    let m = ((&s.m * beta1)? + (&g * (1.0 - beta1))?)
-                        .with_ctx(|| format!("Adam m of `{name}`"))?;
-                    let v = ((&s.v * beta2)? + (g.sqr()? * (1.0 - beta2))?)
-                        .with_ctx(|| format!("Adam v of `{name}`"))?;
-                    (m, v)
+                    Some(
+                        g.detach()
+                            .to_dtype(s.m.dtype())
+                            .with_ctx(|| format!("gradient of `{name}`"))?,
+                    )
                 }
-                None => ((&s.m * beta1)?, (&s.v * beta2)?),
+                None => None,
             };
-            let denom = ((v.sqrt()? / bc2.sqrt())? + eps)?;
-            let update = (m.div(&denom)? * (lr / bc1))?;
-            let p = s
-                .param
-                .as_tensor()
-                .sub(&update)
-                .with_ctx(|| format!("Adam update of `{name}`"))?;
+            let fused = match &g {
+                Some(g) => fused_adam(&self.config, bc1, bc2, s.param.as_tensor(), g, &s.m, &s.v)
+                    .with_ctx(|| format!("Adam update of `{name}`"))?,
+                None => None,
+            };
+            let (p, m, v) = match fused {
+                Some(new) => new,
+                None => composed_adam(
+                    &self.config,
+                    bc1,
+                    bc2,
+                    s.param.as_tensor(),
+                    g.as_ref(),
+                    &s.m,
+                    &s.v,
+                )
+                .with_ctx(|| format!("Adam update of `{name}`"))?,
+            };
             s.param
                 .set(&p)
                 .with_ctx(|| format!("Adam update of `{name}`"))?;
@@ -374,6 +451,49 @@ mod tests {
             "{v2:?}"
         );
         assert_eq!(adam.step_count(), 3);
+    }
+
+    /// The one-pass f32 step is candle's tensor composition bit for bit, over many steps (bias
+    /// corrections near 1 and far from it), with signed zeros, tiny and large gradients.
+    #[test]
+    fn the_fused_step_is_the_tensor_composition_bit_for_bit() {
+        let dev = Device::Cpu;
+        let c = AdamConfig::default().with_lr(1e-3);
+        let n = 37;
+        let mut rng = crate::rng::seeded(5);
+        let mut p = crate::rng::normal(&mut rng, n, DType::F32, &dev).unwrap();
+        let (mut m, mut v) = (p.zeros_like().unwrap(), p.zeros_like().unwrap());
+        let bits = |t: &Tensor| -> Vec<u32> {
+            t.to_vec1::<f32>()
+                .unwrap()
+                .into_iter()
+                .map(f32::to_bits)
+                .collect()
+        };
+        for t in 1..=40u64 {
+            let mut g: Vec<f32> = crate::rng::normal(&mut rng, n, DType::F32, &dev)
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            g[0] = 0.0;
+            g[1] = -0.0;
+            g[2] = 1e-30;
+            g[3] = 3e4;
+            let g = Tensor::new(g.as_slice(), &dev).unwrap();
+            let bc1 = 1.0 - c.beta1.powf(t as f64);
+            let bc2 = 1.0 - c.beta2.powf(t as f64);
+            let (p1, m1, v1) = fused_adam(&c, bc1, bc2, &p, &g, &m, &v).unwrap().unwrap();
+            let (p0, m0, v0) = composed_adam(&c, bc1, bc2, &p, Some(&g), &m, &v).unwrap();
+            assert_eq!(bits(&p1), bits(&p0), "θ at step {t}");
+            assert_eq!(bits(&m1), bits(&m0), "m at step {t}");
+            assert_eq!(bits(&v1), bits(&v0), "v at step {t}");
+            (p, m, v) = (p1, m1, v1);
+        }
+        // Other dtypes take the composition.
+        let p64 = p.to_dtype(DType::F64).unwrap();
+        assert!(fused_adam(&c, 0.1, 0.001, &p64, &p64, &p64, &p64)
+            .unwrap()
+            .is_none());
     }
 
     #[test]
