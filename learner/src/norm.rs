@@ -31,7 +31,7 @@ pub fn layer_norm_taped(
     scale: &Tensor,
     bias: &Tensor,
 ) -> Result<(Tensor, Tensor, Tensor)> {
-    match Rows::of(&[x, scale, bias]) {
+    match Rows::of(&[x, scale, bias]).filter(|_| bias.dims() == scale.dims()) {
         Some(rows) => fused_forward(x, scale, bias, rows),
         None => composed_forward(x, scale, bias),
     }
@@ -39,7 +39,7 @@ pub fn layer_norm_taped(
 
 /// LayerNorm's output alone, differentiable where the inputs are tracked (candle's op then).
 pub fn layer_norm(x: &Tensor, scale: &Tensor, bias: &Tensor) -> Result<Tensor> {
-    match Rows::of(&[x, scale, bias]) {
+    match Rows::of(&[x, scale, bias]).filter(|_| bias.dims() == scale.dims()) {
         Some(rows) => Ok(fused_forward(x, scale, bias, rows)?.0),
         None => candle_nn::ops::layer_norm_slow(x, scale, bias, LAYER_NORM_EPS),
     }
@@ -145,47 +145,67 @@ impl Rows {
     }
 }
 
-/// Whether [`candle_sum`] is candle's row sum on this CPU: candle sums f32 rows with AVX2 where
-/// the CPU has it (on x86_64), in plain order where no SIMD path exists; elsewhere (NEON,
-/// wasm) its order is its own and the composition runs.
+/// Whether candle's row sum on this CPU is one [`RowSum`] reproduces: on x86_64 it sums f32
+/// rows in AVX2 lanes where the CPU has AVX2 and in plain order where it has not; elsewhere
+/// (NEON, wasm) its order is its own and the composition runs.
 fn sum_order_known() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        true
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
+    cfg!(target_arch = "x86_64")
+}
+
+/// candle's f32 row sum (`candle_core::cpu::vec_sum`) as this CPU runs it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum RowSum {
+    /// Four 8-lane accumulators over 32-element steps, combined as (a0 + a1) + (a2 + a3); the
+    /// lanes folded as the two 4-lane halves' sum and two horizontal adds; the tail in turn.
+    Avx2Lanes,
+    /// One accumulator, element after element.
+    Plain,
+}
+
+impl RowSum {
+    /// The order candle takes here (it asks the CPU for AVX2 at run time, as this does).
+    fn here() -> RowSum {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            return RowSum::Avx2Lanes;
+        }
+        RowSum::Plain
     }
 }
 
-/// candle's f32 row sum (`candle_core::cpu::vec_sum`), operation for operation.
-#[inline]
-fn candle_sum(row: &[f32]) -> f32 {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // Four accumulators of 8 lanes over 32-element steps; (x0 + x1) + (x2 + x3), then the
-        // lanes as _mm_add_ps of the halves and two _mm_hadd_ps; then the tail in turn.
-        let steps = row.len() / 32 * 32;
-        let mut acc = [[0f32; 8]; 4];
-        for chunk in row[..steps].chunks_exact(32) {
-            for (j, lanes) in acc.iter_mut().enumerate() {
-                for (l, a) in lanes.iter_mut().enumerate() {
-                    *a += chunk[8 * j + l];
-                }
-            }
-        }
-        let x = |j: usize, l: usize| acc[j][l];
-        let x0: [f32; 8] = std::array::from_fn(|l| (x(0, l) + x(1, l)) + (x(2, l) + x(3, l)));
-        let t0: [f32; 4] = std::array::from_fn(|l| x0[l] + x0[l + 4]);
-        let mut sum = (t0[0] + t0[1]) + (t0[2] + t0[3]);
-        for v in &row[steps..] {
-            sum += v;
-        }
-        return sum;
-    }
+/// Σ row in plain order.
+#[inline(always)]
+fn plain_sum(row: &[f32]) -> f32 {
     let mut sum = 0f32;
     for v in row {
+        sum += v;
+    }
+    sum
+}
+
+/// Σ row in candle's AVX2 lane order ([`RowSum::Avx2Lanes`]), in AVX2 registers.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn avx2_lanes_sum(row: &[f32]) -> f32 {
+    use std::arch::x86_64::*;
+    let steps = row.len() / 32;
+    let mut acc = [_mm256_setzero_ps(); 4];
+    for chunk in row.chunks_exact(32) {
+        for (j, a) in acc.iter_mut().enumerate() {
+            // SAFETY: 8 f32 from chunk[8j..8j + 8], inside the 32-element chunk.
+            let v = unsafe { _mm256_loadu_ps(chunk.as_ptr().add(8 * j)) };
+            *a = _mm256_add_ps(*a, v);
+        }
+    }
+    let a = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
+    let halves = _mm_add_ps(_mm256_castps256_ps128(a), _mm256_extractf128_ps::<1>(a));
+    let pairs = _mm_hadd_ps(halves, halves);
+    let mut sum = _mm_cvtss_f32(_mm_hadd_ps(pairs, pairs));
+    for v in &row[steps * 32..] {
         sum += v;
     }
     sum
@@ -224,35 +244,17 @@ fn fused_forward(
         bt.storage_and_layout(),
     );
     let (xd, scale, bias) = (data(&xs, xl)?, data(&ss, sl)?, data(&bs, bl)?);
-    // `x / n` and `var + ε` are candle affines: v·f32(mul) + f32(add).
-    let inv_n = (1.0 / width as f64) as f32;
     let (mut y, mut xhat, mut inv_std) = (
         vec![0f32; rows * width],
         vec![0f32; rows * width],
         vec![0f32; rows],
     );
-    let mut squares = vec![0f32; width];
-    let outputs = y
-        .chunks_exact_mut(width)
-        .zip(xhat.chunks_exact_mut(width))
-        .zip(inv_std.iter_mut());
-    for (r, (row, ((y, xhat), inv))) in xd.chunks_exact(width).zip(outputs).enumerate() {
-        let m = walk.member(r);
-        let gamma = &scale[m * width..(m + 1) * width];
-        let beta = &bias[m * width..(m + 1) * width];
-        let mean = candle_sum(row) * inv_n + 0.0;
-        // x̂ holds the centred row until σ is known.
-        for ((c, s), v) in xhat.iter_mut().zip(squares.iter_mut()).zip(row) {
-            *c = v - mean;
-            *s = *c * *c;
-        }
-        let var = candle_sum(&squares) * inv_n + 0.0;
-        let std = (var * 1.0 + LAYER_NORM_EPS).sqrt();
-        for (((n, y), g), b) in xhat.iter_mut().zip(y.iter_mut()).zip(gamma).zip(beta) {
-            *n /= std;
-            *y = *n * g + b;
-        }
-        *inv = std.recip();
+    let out = (&mut y[..], &mut xhat[..], &mut inv_std[..]);
+    match RowSum::here() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `here` found AVX2.
+        RowSum::Avx2Lanes => unsafe { forward_rows_avx2(walk, xd, scale, bias, out) },
+        _ => forward_rows::<PlainSum>(walk, xd, scale, bias, out),
     }
     let dims = x.dims();
     let mut row_dims = dims.to_vec();
@@ -292,8 +294,91 @@ fn fused_backward(
         data(&is, il)?,
         data(&ss, sl)?,
     );
-    let inv_n = (1.0 / width as f64) as f32;
     let mut out = vec![0f32; rows * width];
+    match RowSum::here() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `here` found AVX2.
+        RowSum::Avx2Lanes => unsafe { backward_rows_avx2(walk, gd, xd, inv_std, scale, &mut out) },
+        _ => backward_rows::<PlainSum>(walk, gd, xd, inv_std, scale, &mut out),
+    }
+    tensor(out, g, g.dims())
+}
+
+/// A row sum the row loops are compiled with.
+trait SumRows {
+    fn sum(row: &[f32]) -> f32;
+}
+
+struct PlainSum;
+
+impl SumRows for PlainSum {
+    #[inline(always)]
+    fn sum(row: &[f32]) -> f32 {
+        plain_sum(row)
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+struct Avx2LanesSum;
+
+#[cfg(target_arch = "x86_64")]
+impl SumRows for Avx2LanesSum {
+    #[inline(always)]
+    fn sum(row: &[f32]) -> f32 {
+        // SAFETY: only the `_avx2` row loops, entered where the CPU has AVX2, use this sum.
+        unsafe { avx2_lanes_sum(row) }
+    }
+}
+
+/// The forward pass over the rows: y = x̂·γ + β, x̂ and 1/σ, in candle's operations.
+#[inline(always)]
+fn forward_rows<S: SumRows>(
+    walk: Rows,
+    xd: &[f32],
+    scale: &[f32],
+    bias: &[f32],
+    (y, xhat, inv_std): (&mut [f32], &mut [f32], &mut [f32]),
+) {
+    let width = walk.width;
+    // `x / n` and `var + ε` are candle affines: v·f32(mul) + f32(add).
+    let inv_n = (1.0 / width as f64) as f32;
+    let mut squares = vec![0f32; width];
+    let outputs = y
+        .chunks_exact_mut(width)
+        .zip(xhat.chunks_exact_mut(width))
+        .zip(inv_std.iter_mut());
+    for (r, (row, ((y, xhat), inv))) in xd.chunks_exact(width).zip(outputs).enumerate() {
+        let m = walk.member(r);
+        let gamma = &scale[m * width..(m + 1) * width];
+        let beta = &bias[m * width..(m + 1) * width];
+        let mean = S::sum(row) * inv_n + 0.0;
+        // x̂ holds the centred row until σ is known.
+        for ((c, s), v) in xhat.iter_mut().zip(squares.iter_mut()).zip(row) {
+            *c = v - mean;
+            *s = *c * *c;
+        }
+        let var = S::sum(&squares) * inv_n + 0.0;
+        let std = (var * 1.0 + LAYER_NORM_EPS).sqrt();
+        for (((n, y), g), b) in xhat.iter_mut().zip(y.iter_mut()).zip(gamma).zip(beta) {
+            *n /= std;
+            *y = *n * g + b;
+        }
+        *inv = std.recip();
+    }
+}
+
+/// The backward pass over the rows: (1/σ)·(ĝ − mean ĝ − x̂·mean(ĝ ⊙ x̂)).
+#[inline(always)]
+fn backward_rows<S: SumRows>(
+    walk: Rows,
+    gd: &[f32],
+    xd: &[f32],
+    inv_std: &[f32],
+    scale: &[f32],
+    out: &mut [f32],
+) {
+    let width = walk.width;
+    let inv_n = (1.0 / width as f64) as f32;
     let (mut gh, mut ghx) = (vec![0f32; width], vec![0f32; width]);
     let rows_in = gd.chunks_exact(width).zip(xd.chunks_exact(width));
     for (r, ((g_row, xh), out)) in rows_in.zip(out.chunks_exact_mut(width)).enumerate() {
@@ -307,13 +392,39 @@ fn fused_backward(
             *h = gv * s;
             *hx = *h * x;
         }
-        let m1 = candle_sum(&gh) * inv_n + 0.0;
-        let m2 = candle_sum(&ghx) * inv_n + 0.0;
+        let m1 = S::sum(&gh) * inv_n + 0.0;
+        let m2 = S::sum(&ghx) * inv_n + 0.0;
         for ((o, h), x) in out.iter_mut().zip(&gh).zip(xh) {
             *o = ((h - m1) - x * m2) * inv_std[r];
         }
     }
-    tensor(out, g, g.dims())
+}
+
+// The row loops compiled for AVX2: candle's lane-order sum in registers, and the elementwise
+// arithmetic (each operation correctly rounded, none fused) eight lanes at a time — the same bits.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn forward_rows_avx2(
+    walk: Rows,
+    xd: &[f32],
+    scale: &[f32],
+    bias: &[f32],
+    out: (&mut [f32], &mut [f32], &mut [f32]),
+) {
+    forward_rows::<Avx2LanesSum>(walk, xd, scale, bias, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn backward_rows_avx2(
+    walk: Rows,
+    gd: &[f32],
+    xd: &[f32],
+    inv_std: &[f32],
+    scale: &[f32],
+    out: &mut [f32],
+) {
+    backward_rows::<Avx2LanesSum>(walk, gd, xd, inv_std, scale, out)
 }
 
 #[cfg(test)]
@@ -374,6 +485,110 @@ mod tests {
                 assert_eq!(bits(&gx), bits(&gx0), "{what}: input gradient");
             }
         }
+    }
+
+    /// candle's AVX2 lane order written out element by element: the oracle of the vector sum.
+    struct LanesOneByOne;
+
+    impl SumRows for LanesOneByOne {
+        fn sum(row: &[f32]) -> f32 {
+            let steps = row.len() / 32 * 32;
+            let mut acc = [[0f32; 8]; 4];
+            for chunk in row[..steps].chunks_exact(32) {
+                for (j, lanes) in acc.iter_mut().enumerate() {
+                    for (l, a) in lanes.iter_mut().enumerate() {
+                        *a += chunk[8 * j + l];
+                    }
+                }
+            }
+            let x = |j: usize, l: usize| acc[j][l];
+            let x0: [f32; 8] = std::array::from_fn(|l| (x(0, l) + x(1, l)) + (x(2, l) + x(3, l)));
+            let t0: [f32; 4] = std::array::from_fn(|l| x0[l] + x0[l + 4]);
+            let mut sum = (t0[0] + t0[1]) + (t0[2] + t0[3]);
+            for v in &row[steps..] {
+                sum += v;
+            }
+            sum
+        }
+    }
+
+    /// The AVX2 row loops (vector sum, the elementwise arithmetic in 8 lanes) give the bits of
+    /// the portable loops with candle's lane order summed one element at a time, and the plain
+    /// order is the sequential sum; rows of every length around the 8- and 32-element steps.
+    #[test]
+    fn the_avx2_row_loops_are_the_portable_ones_bit_for_bit() {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            for width in (1..=100).chain([127, 128, 129, 255, 256, 300]) {
+                let rows = 6;
+                let walk = Rows {
+                    rows,
+                    width,
+                    block: 3,
+                };
+                let v = |seed, n| bits_of(&random(&[n], seed, 3.0));
+                let (x, scale, bias, g) = (
+                    v(width as u64, rows * width),
+                    v(width as u64 + 1, 2 * width),
+                    v(width as u64 + 2, 2 * width),
+                    v(width as u64 + 3, rows * width),
+                );
+                let sums: Vec<(u32, u32)> = x
+                    .chunks(width)
+                    .map(|r| {
+                        // SAFETY: the CPU has AVX2.
+                        let fast = unsafe { avx2_lanes_sum(r) };
+                        (fast.to_bits(), LanesOneByOne::sum(r).to_bits())
+                    })
+                    .collect();
+                assert!(sums.iter().all(|(a, b)| a == b), "width {width}: {sums:?}");
+                let run = |avx2: bool| {
+                    let (mut y, mut xhat, mut inv) = (
+                        vec![0f32; rows * width],
+                        vec![0f32; rows * width],
+                        vec![0f32; rows],
+                    );
+                    let out = (&mut y[..], &mut xhat[..], &mut inv[..]);
+                    if avx2 {
+                        // SAFETY: the CPU has AVX2.
+                        unsafe { forward_rows_avx2(walk, &x, &scale, &bias, out) }
+                    } else {
+                        forward_rows::<LanesOneByOne>(walk, &x, &scale, &bias, out)
+                    }
+                    let mut gx = vec![0f32; rows * width];
+                    if avx2 {
+                        // SAFETY: the CPU has AVX2.
+                        unsafe { backward_rows_avx2(walk, &g, &xhat, &inv, &scale, &mut gx) }
+                    } else {
+                        backward_rows::<LanesOneByOne>(walk, &g, &xhat, &inv, &scale, &mut gx)
+                    }
+                    [y, xhat, inv, gx].map(|v| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>())
+                };
+                assert_eq!(run(true), run(false), "width {width}");
+            }
+        }
+        let row: Vec<f32> = bits_of(&random(&[77], 9, 2.0));
+        let mut want = 0f32;
+        for v in &row {
+            want += v;
+        }
+        assert_eq!(PlainSum::sum(&row).to_bits(), want.to_bits());
+    }
+
+    fn bits_of(t: &Tensor) -> Vec<f32> {
+        t.to_vec1().unwrap()
+    }
+
+    /// A bias shaped like x (not like the scale) is no row vector: it takes the composition,
+    /// which adds it element by element.
+    #[test]
+    fn an_x_shaped_bias_takes_candles_operations() {
+        let x = random(&[6, 40], 11, 2.0);
+        let (scale, bias) = (random(&[40], 12, 1.0), random(&[6, 40], 13, 1.0));
+        let slow = candle_nn::ops::layer_norm_slow(&x, &scale, &bias, LAYER_NORM_EPS).unwrap();
+        assert_eq!(bits(&layer_norm(&x, &scale, &bias).unwrap()), bits(&slow));
+        let (y, _, _) = layer_norm_taped(&x, &scale, &bias).unwrap();
+        assert_eq!(bits(&y), bits(&slow));
     }
 
     #[test]
