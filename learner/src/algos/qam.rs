@@ -65,11 +65,6 @@ impl QamConfig {
         }
         Ok(())
     }
-
-    fn to_json(&self) -> Result<String> {
-        serde_json::to_string(self)
-            .map_err(|e| invalid(format!("serializing the QAM configuration: {e}")))
-    }
 }
 
 /// The QAM agent.
@@ -180,13 +175,13 @@ impl Algorithm for Qam {
         self.core.save(
             dir,
             self.name(),
-            &self.config.to_json()?,
+            &ConfigRecord::of(&self.config, "QAM")?,
             serde_json::Map::new(),
         )
     }
 
     fn load(&mut self, dir: &Path) -> Result<()> {
-        let config = self.config.to_json()?;
+        let config = ConfigRecord::of(&self.config, "QAM")?;
         self.core.load(dir, self.name(), &config, &[])?;
         Ok(())
     }

@@ -38,16 +38,16 @@ use super::kit::*;
 /// The SAC v2 agent.
 pub struct Sac {
     core: SoftCore,
-    config_json: String,
+    config_record: ConfigRecord,
     updates: u64,
 }
 
 impl Sac {
     pub fn new(config: SacConfig, rng: &mut RunRng) -> Result<Sac> {
-        let config_json = to_json(&config, "SAC")?;
+        let config_record = ConfigRecord::of(&config, "SAC")?;
         Ok(Sac {
             core: SoftCore::new(config, "sac", rng)?,
-            config_json,
+            config_record,
             updates: 0,
         })
     }
@@ -163,11 +163,16 @@ impl Algorithm for Sac {
 
     fn save(&self, dir: &Path) -> Result<()> {
         self.core.save(dir, "sac")?;
-        write_state(dir, "sac", &self.config_json, &[("updates", self.updates)])
+        write_state(
+            dir,
+            "sac",
+            &self.config_record,
+            &[("updates", self.updates)],
+        )
     }
 
     fn load(&mut self, dir: &Path) -> Result<()> {
-        let counters = read_state(dir, "sac", &self.config_json, &["updates"])?;
+        let counters = read_state(dir, "sac", &self.config_record, &["updates"])?;
         self.core.load(dir, "sac")?;
         self.updates = counters[0];
         Ok(())

@@ -51,8 +51,8 @@ pub type Td3 = DeterministicAgent<Td3Objective>;
 
 impl Td3 {
     pub fn new(config: Td3Config, rng: &mut RunRng) -> Result<Td3> {
-        let config_json = to_json(&config, "TD3")?;
-        DeterministicAgent::with_objective(Td3Objective, config, config_json, rng)
+        let record = ConfigRecord::of(&config, "TD3")?;
+        DeterministicAgent::with_objective(Td3Objective, config, record, rng)
     }
 }
 

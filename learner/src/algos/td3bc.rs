@@ -109,11 +109,11 @@ pub type Td3Bc = DeterministicAgent<Td3BcObjective>;
 impl Td3Bc {
     pub fn new(config: Td3BcConfig, rng: &mut RunRng) -> Result<Td3Bc> {
         AlgoConfig::validate(&config)?;
-        let config_json = to_json(&config, "TD3+BC")?;
+        let record = ConfigRecord::of(&config, "TD3+BC")?;
         let objective = Td3BcObjective {
             alpha: config.alpha,
         };
-        DeterministicAgent::with_objective(objective, config.td3, config_json, rng)
+        DeterministicAgent::with_objective(objective, config.td3, record, rng)
     }
 }
 

@@ -130,11 +130,6 @@ impl TrqamConfig {
         }
         Ok(())
     }
-
-    fn to_json(&self) -> Result<String> {
-        serde_json::to_string(self)
-            .map_err(|e| invalid(format!("serializing the TRQAM configuration: {e}")))
-    }
 }
 
 /// The EMA and projected dual step (spec §3): returns (λ, D̄) after observing the estimate `kl`.
@@ -304,12 +299,16 @@ impl Algorithm for Trqam {
         let mut state = serde_json::Map::new();
         state.insert("lambda".into(), f64_to_json(self.lambda));
         state.insert("kl_ema".into(), f64_to_json(self.kl_ema));
-        self.core
-            .save(dir, self.name(), &self.config.to_json()?, state)
+        self.core.save(
+            dir,
+            self.name(),
+            &ConfigRecord::of(&self.config, "TRQAM")?,
+            state,
+        )
     }
 
     fn load(&mut self, dir: &Path) -> Result<()> {
-        let config = self.config.to_json()?;
+        let config = ConfigRecord::of(&self.config, "TRQAM")?;
         let v = self
             .core
             .load(dir, self.name(), &config, &["lambda", "kl_ema"])?;

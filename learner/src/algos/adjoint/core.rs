@@ -599,12 +599,12 @@ impl AmCore {
         &self,
         dir: &Path,
         algorithm: &str,
-        config_json: &str,
+        config: &ConfigRecord,
         mut state: serde_json::Map<String, Value>,
     ) -> Result<()> {
-        let mut file = StateFile::new(dir, algorithm, config_json);
+        let mut file = StateFile::new(dir, algorithm, config);
         file.fields.append(&mut state);
-        if let Ok(readable) = serde_json::from_str::<Value>(config_json) {
+        if let Ok(readable) = serde_json::from_str::<Value>(config.text()) {
             file.fields.insert("config".into(), readable);
         }
         for (name, store) in self.stores() {
@@ -626,17 +626,16 @@ impl AmCore {
 
     /// Restores what [`AmCore::save`] wrote and returns the caller's f64 scalars named `scalars`
     /// (read and checked before any tensor is touched).
-    /// The saved `algorithm` and `config_json` must equal `algorithm` and `config_json` (a
-    /// checkpoint continues exactly the run that wrote it; the configuration is compared as its
-    /// serialized text, so no float is re-parsed).
+    /// The saved `algorithm` must be `algorithm` and its configuration match `config` (a
+    /// checkpoint continues exactly the run that wrote it: [`ConfigRecord::matches`]).
     pub fn load(
         &mut self,
         dir: &Path,
         algorithm: &str,
-        config_json: &str,
+        config: &ConfigRecord,
         scalars: &[&str],
     ) -> Result<Vec<f64>> {
-        let file = StateFile::read(dir, algorithm, config_json)?;
+        let file = StateFile::read(dir, algorithm, config)?;
         let (updates, bc_updates) = (file.count("updates")?, file.count("bc_updates")?);
         let values = scalars
             .iter()

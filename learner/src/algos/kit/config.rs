@@ -163,12 +163,6 @@ pub fn config_from_json<T: Serialize + DeserializeOwned + Default>(json: &str) -
     serde_json::from_value(given).map_err(|e| invalid(format!("configuration JSON: {e}")))
 }
 
-/// A configuration as the text its checkpoints record.
-pub fn to_json<T: Serialize>(config: &T, what: &str) -> Result<String> {
-    serde_json::to_string(config)
-        .map_err(|e| invalid(format!("serializing the {what} config: {e}")))
-}
-
 /// `name` lies in [0, 1] (a discount, a Polyak rate).
 pub fn check_unit(name: &str, value: f64) -> Result<()> {
     ensure!(

@@ -25,7 +25,7 @@ use crate::rng::{normal, RunRng};
 use super::{
     act_rows, batch_tensors, check_actor_critic, grads_step, in_lanes, lane_mean, merge_lane_grads,
     parse_f64, parse_hidden, parse_usize, read_state, scalar, td_target, write_state, BatchTensors,
-    TwinCritic,
+    ConfigRecord, TwinCritic,
 };
 
 /// TD3 hyperparameters.
@@ -221,8 +221,8 @@ impl Td3Config {
 pub struct DeterministicCore {
     prefix: &'static str,
     config: Td3Config,
-    /// The configuration text checkpoints record (the algorithm's whole configuration).
-    config_json: String,
+    /// The configuration checkpoints record (the algorithm's whole configuration).
+    config_record: ConfigRecord,
     actor_store: ParamStore,
     actor_target_store: ParamStore,
     actor: Mlp,
@@ -234,11 +234,11 @@ pub struct DeterministicCore {
 }
 
 impl DeterministicCore {
-    /// `config_json` is what checkpoints of the algorithm record and compare on load.
+    /// `config_record` is what checkpoints of the algorithm record and compare on load.
     pub fn new(
         prefix: &'static str,
         config: Td3Config,
-        config_json: String,
+        config_record: ConfigRecord,
         rng: &mut RunRng,
     ) -> Result<DeterministicCore> {
         config.validate()?;
@@ -267,7 +267,7 @@ impl DeterministicCore {
         Ok(DeterministicCore {
             prefix,
             config,
-            config_json,
+            config_record,
             actor_store,
             actor_target_store,
             actor,
@@ -464,12 +464,12 @@ impl DeterministicCore {
             .save(&dir.join(format!("{p}.actor.adam.safetensors")))?;
         self.adam_critic
             .save(&dir.join(format!("{p}.critic.adam.safetensors")))?;
-        write_state(dir, p, &self.config_json, &[("updates", self.updates)])
+        write_state(dir, p, &self.config_record, &[("updates", self.updates)])
     }
 
     pub fn load(&mut self, dir: &Path) -> Result<()> {
         let p = self.prefix;
-        let counters = read_state(dir, p, &self.config_json, &["updates"])?;
+        let counters = read_state(dir, p, &self.config_record, &["updates"])?;
         for (name, store) in self.stores() {
             store.load(&dir.join(format!("{name}.safetensors")))?;
         }
@@ -506,16 +506,16 @@ pub struct DeterministicAgent<O: ActorObjective> {
 }
 
 impl<O: ActorObjective> DeterministicAgent<O> {
-    /// `config_json` is the whole configuration as checkpoints record it.
+    /// `config_record` is the whole configuration as checkpoints record it.
     pub fn with_objective(
         objective: O,
         config: Td3Config,
-        config_json: String,
+        config_record: ConfigRecord,
         rng: &mut RunRng,
     ) -> Result<Self> {
         Ok(DeterministicAgent {
             objective,
-            core: DeterministicCore::new(O::NAME, config, config_json, rng)?,
+            core: DeterministicCore::new(O::NAME, config, config_record, rng)?,
         })
     }
 

@@ -426,7 +426,7 @@ struct Behaviour {
 /// The ParPI agent.
 pub struct Parpi {
     config: ParpiConfig,
-    config_json: String,
+    config_record: ConfigRecord,
     core: SoftCore,
     disc: Discriminator,
     bc: Option<Behaviour>,
@@ -436,7 +436,7 @@ pub struct Parpi {
 impl Parpi {
     pub fn new(config: ParpiConfig, rng: &mut RunRng) -> Result<Parpi> {
         config.validate()?;
-        let config_json = to_json(&config, "ParPI")?;
+        let config_record = ConfigRecord::of(&config, "ParPI")?;
         let core = SoftCore::new(config.sac.clone(), "parpi", rng)?;
         let (o, d) = (config.sac.obs_dim, config.sac.act_dim);
         let disc = Discriminator::new(
@@ -467,7 +467,7 @@ impl Parpi {
         };
         Ok(Parpi {
             config,
-            config_json,
+            config_record,
             core,
             disc,
             bc,
@@ -716,13 +716,13 @@ impl Algorithm for Parpi {
         write_state(
             dir,
             "parpi",
-            &self.config_json,
+            &self.config_record,
             &[("updates", self.updates)],
         )
     }
 
     fn load(&mut self, dir: &Path) -> Result<()> {
-        let counters = read_state(dir, "parpi", &self.config_json, &["updates"])?;
+        let counters = read_state(dir, "parpi", &self.config_record, &["updates"])?;
         self.core.load(dir, "parpi")?;
         self.disc.load(dir, "parpi.disc")?;
         if let Some(bc) = &mut self.bc {
