@@ -109,7 +109,6 @@ fn fused_adam(
     m: &Tensor,
     v: &Tensor,
 ) -> candle_core::Result<Option<(Tensor, Tensor, Tensor)>> {
-    use candle_core::{CpuStorage, Storage};
     let all = [param, g, m, v];
     if !all
         .iter()
@@ -120,12 +119,10 @@ fn fused_adam(
     let guards: Vec<_> = all.iter().map(|t| t.storage_and_layout()).collect();
     let mut slices = Vec::with_capacity(4);
     for (storage, layout) in &guards {
-        let (Storage::Cpu(CpuStorage::F32(data)), Some((start, end))) =
-            (&**storage, layout.contiguous_offsets())
-        else {
+        let Some(x) = cpu_f32(storage, layout) else {
             return Ok(None);
         };
-        slices.push(&data[start..end]);
+        slices.push(x);
     }
     let [p0, g, m0, v0] = [slices[0], slices[1], slices[2], slices[3]];
     let f = |x: f64| x as f32;
@@ -341,15 +338,48 @@ pub fn grad_norm(grads: &GradStore, store: &ParamStore) -> Result<f64> {
     let mut sq = 0.0f64;
     for (name, var) in store.iter() {
         if let Some(g) = grads.get(var.as_tensor()) {
-            sq += g
-                .to_dtype(DType::F64)
-                .and_then(|g| g.sqr())
-                .and_then(|g| g.sum_all())
-                .and_then(|g| g.to_scalar::<f64>())
-                .with_ctx(|| format!("norm of the gradient of `{name}`"))?;
+            sq += match fused_sum_of_squares(g) {
+                Some(s) => s,
+                None => g
+                    .to_dtype(DType::F64)
+                    .and_then(|g| g.sqr())
+                    .and_then(|g| g.sum_all())
+                    .and_then(|g| g.to_scalar::<f64>())
+                    .with_ctx(|| format!("norm of the gradient of `{name}`"))?,
+            };
         }
     }
     Ok(sq.sqrt())
+}
+
+/// The f32 elements of a contiguous f32 CPU tensor's storage, or `None` for other tensors.
+pub(crate) fn cpu_f32<'a>(
+    storage: &'a candle_core::Storage,
+    layout: &candle_core::Layout,
+) -> Option<&'a [f32]> {
+    use candle_core::{CpuStorage, Storage};
+    let (Storage::Cpu(CpuStorage::F32(data)), Some((start, end))) =
+        (storage, layout.contiguous_offsets())
+    else {
+        return None;
+    };
+    Some(&data[start..end])
+}
+
+/// Σ g² of an f32 CPU tensor as the composition `to_dtype(F64)`, `sqr`, `sum_all` computes it
+/// (candle sums f64 elements in turn from zero), in one pass and no allocation.
+fn fused_sum_of_squares(g: &Tensor) -> Option<f64> {
+    if g.dtype() != DType::F32 || !g.device().is_cpu() {
+        return None;
+    }
+    let (storage, layout) = g.storage_and_layout();
+    let x = cpu_f32(&storage, layout)?;
+    let mut sum = 0f64;
+    for &v in x {
+        let v = v as f64;
+        sum += v * v;
+    }
+    Some(sum)
 }
 
 /// Scales the gradients of `store`'s parameters so that their global norm is at most `max_norm`
@@ -387,12 +417,34 @@ pub fn polyak_update(target: &ParamStore, online: &ParamStore, tau: f64) -> Resu
     );
     target.check_same_layout(online)?;
     for ((name, t), (_, o)) in target.iter().zip(online.iter()) {
-        let new = ((o.as_tensor() * tau)? + (t.as_tensor() * (1.0 - tau))?)
-            .with_ctx(|| format!("Polyak update of `{name}`"))?;
-        t.set(&new)
-            .with_ctx(|| format!("Polyak update of `{name}`"))?;
+        let ctx = || format!("Polyak update of `{name}`");
+        let new = match fused_polyak(t.as_tensor(), o.as_tensor(), tau).with_ctx(ctx)? {
+            Some(new) => new,
+            None => ((o.as_tensor() * tau)? + (t.as_tensor() * (1.0 - tau))?).with_ctx(ctx)?,
+        };
+        t.set(&new).with_ctx(ctx)?;
     }
     Ok(())
+}
+
+/// τ·online + (1 − τ)·target in one pass over f32 CPU tensors, as candle's `t * a` (the affine
+/// `t·f32(a) + 0`) and `+` compute it; `None` for other tensors.
+fn fused_polyak(target: &Tensor, online: &Tensor, tau: f64) -> candle_core::Result<Option<Tensor>> {
+    let plain = |t: &Tensor| t.dtype() == DType::F32 && t.device().is_cpu();
+    if !plain(target) || !plain(online) || target.shape() != online.shape() {
+        return Ok(None);
+    }
+    let ((ts, tl), (os, ol)) = (target.storage_and_layout(), online.storage_and_layout());
+    let (Some(t), Some(o)) = (cpu_f32(&ts, tl), cpu_f32(&os, ol)) else {
+        return Ok(None);
+    };
+    let (a, b) = (tau as f32, (1.0 - tau) as f32);
+    let new: Vec<f32> = o
+        .iter()
+        .zip(t)
+        .map(|(&o, &t)| (o * a + 0.0) + (t * b + 0.0))
+        .collect();
+    Tensor::from_vec(new, target.shape(), target.device()).map(Some)
 }
 
 #[cfg(test)]
@@ -451,6 +503,80 @@ mod tests {
             "{v2:?}"
         );
         assert_eq!(adam.step_count(), 3);
+    }
+
+    fn random_tensor(shape: &[usize], seed: u64, spread: f32) -> Tensor {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(seed);
+        let n: usize = shape.iter().product();
+        let mut v: Vec<f32> = (0..n)
+            .map(|_| rng.random_range(-1.0f32..1.0) * spread)
+            .collect();
+        // signed zeros, a subnormal and a large value among them
+        for (i, x) in [0.0, -0.0, 1e-40, 3e4].into_iter().enumerate() {
+            if i < n {
+                v[i * 7 % n] = x;
+            }
+        }
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    }
+
+    fn bits(t: &Tensor) -> Vec<u32> {
+        let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        v.into_iter().map(f32::to_bits).collect()
+    }
+
+    /// The one-pass Σ g² and Polyak average are the compositions they replace, bit for bit.
+    #[test]
+    fn the_fused_norm_and_polyak_are_the_compositions_bit_for_bit() {
+        for (i, shape) in [
+            vec![1],
+            vec![5],
+            vec![64],
+            vec![9, 64],
+            vec![2, 1, 64],
+            vec![64, 65],
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let g = random_tensor(&shape, i as u64, 3.0);
+            let composed = g
+                .to_dtype(DType::F64)
+                .and_then(|g| g.sqr())
+                .and_then(|g| g.sum_all())
+                .and_then(|g| g.to_scalar::<f64>())
+                .unwrap();
+            assert_eq!(
+                fused_sum_of_squares(&g).unwrap().to_bits(),
+                composed.to_bits(),
+                "{shape:?}"
+            );
+            let t = random_tensor(&shape, i as u64 + 100, 1.0);
+            for tau in [0.005, 0.3, 1.0, 0.0] {
+                let want = ((&g * tau).unwrap() + (&t * (1.0 - tau)).unwrap()).unwrap();
+                let got = fused_polyak(&t, &g, tau).unwrap().unwrap();
+                assert_eq!(got.dims(), want.dims());
+                assert_eq!(bits(&got), bits(&want), "{shape:?}, τ = {tau}");
+            }
+        }
+        // Other tensors take the composition.
+        let g64 = random_tensor(&[4], 1, 1.0).to_dtype(DType::F64).unwrap();
+        assert!(fused_sum_of_squares(&g64).is_none());
+        assert!(fused_polyak(&g64, &g64, 0.5).unwrap().is_none());
+        let strided = random_tensor(&[3, 4], 2, 1.0).t().unwrap();
+        assert!(fused_sum_of_squares(&strided).is_none());
+        let store = one_param(&[1.0, -2.0, 3.0]);
+        let grads = grads_of(&store, &[3.0, 4.0, 12.0]);
+        assert_eq!(grad_norm(&grads, &store).unwrap(), 13.0);
+        let target = store.deep_copy().unwrap();
+        store
+            .get("p")
+            .unwrap()
+            .set(&Tensor::new(&[3f32, 2.0, 1.0], &Device::Cpu).unwrap())
+            .unwrap();
+        polyak_update(&target, &store, 0.5).unwrap();
+        assert_eq!(values(&target), vec![2.0, 0.0, 2.0]);
     }
 
     /// The one-pass f32 step is candle's tensor composition bit for bit, over many steps (bias

@@ -11,10 +11,11 @@
 //! the same numbers everywhere.
 
 use candle_core::backprop::GradStore;
-use candle_core::Tensor;
+use candle_core::{DType, Tensor};
 
 use super::fork;
 use crate::error::{Context, Result};
+use crate::optim::cpu_f32;
 use crate::params::ParamStore;
 
 /// Rows below which an update is not split: at 64×2 a 32-row half still gains from the second
@@ -61,27 +62,63 @@ pub fn merge_lane_grads<'a>(
     for store in stores {
         for (name, var) in store.iter() {
             let ctx = || format!("merging the lanes' gradients of {name}");
-            let mut sum: Option<Tensor> = None;
-            for (rows, grads) in &lanes {
-                let Some(g) = grads.get(var.as_tensor()) else {
-                    continue;
-                };
-                let g = if lanes.len() == 1 {
-                    g.clone()
-                } else {
-                    g.affine(*rows as f64 / total as f64, 0.0).with_ctx(ctx)?
-                };
-                sum = Some(match sum {
-                    None => g,
-                    Some(s) => (s + g).with_ctx(ctx)?,
-                });
-            }
-            if let Some(g) = sum {
-                merged.insert(var.as_tensor(), g.detach());
-            }
+            let parts: Vec<(f64, &Tensor)> = lanes
+                .iter()
+                .filter_map(|(rows, grads)| {
+                    let g = grads.get(var.as_tensor())?;
+                    Some((*rows as f64 / total as f64, g))
+                })
+                .collect();
+            let sum = match parts.as_slice() {
+                [] => continue,
+                _ if lanes.len() == 1 => parts[0].1.clone(),
+                _ => match fused_weighted_sum(&parts).with_ctx(ctx)? {
+                    Some(sum) => sum,
+                    None => {
+                        let mut sum: Option<Tensor> = None;
+                        for (w, g) in &parts {
+                            let g = g.affine(*w, 0.0).with_ctx(ctx)?;
+                            sum = Some(match sum {
+                                None => g,
+                                Some(s) => (s + g).with_ctx(ctx)?,
+                            });
+                        }
+                        sum.expect("at least one part")
+                    }
+                },
+            };
+            merged.insert(var.as_tensor(), sum.detach());
         }
     }
     Ok(merged)
+}
+
+/// Σ_l w_l·g_l over f32 CPU tensors of one shape in one pass, as the composition computes it:
+/// candle's `g.affine(w, 0)` is `g·f32(w) + 0`, the sum is taken in lane order. `None` for other
+/// tensors.
+fn fused_weighted_sum(parts: &[(f64, &Tensor)]) -> candle_core::Result<Option<Tensor>> {
+    let (_, first) = parts[0];
+    let plain =
+        |t: &Tensor| t.dtype() == DType::F32 && t.device().is_cpu() && t.shape() == first.shape();
+    if !parts.iter().all(|(_, g)| plain(g)) {
+        return Ok(None);
+    }
+    let guards: Vec<_> = parts.iter().map(|(_, g)| g.storage_and_layout()).collect();
+    let mut slices = Vec::with_capacity(parts.len());
+    for (storage, layout) in &guards {
+        let Some(x) = cpu_f32(storage, layout) else {
+            return Ok(None);
+        };
+        slices.push(x);
+    }
+    let weights: Vec<f32> = parts.iter().map(|(w, _)| *w as f32).collect();
+    let mut sum: Vec<f32> = slices[0].iter().map(|&g| g * weights[0] + 0.0).collect();
+    for (x, &w) in slices[1..].iter().zip(&weights[1..]) {
+        for (s, &g) in sum.iter_mut().zip(*x) {
+            *s += g * w + 0.0;
+        }
+    }
+    Tensor::from_vec(sum, first.shape(), first.device()).map(Some)
 }
 
 /// Σ_l (n_l / n)·value_l: a per-lane mean over rows as the batch's mean.
@@ -115,6 +152,45 @@ mod tests {
             }
             assert_eq!(next, rows);
         }
+    }
+
+    /// The one-pass weighted sum is the composition of affines and adds it replaces, bit for
+    /// bit, for two and three lanes of unequal weights; other tensors take the composition.
+    #[test]
+    fn the_fused_merge_is_the_composition_bit_for_bit() {
+        let dev = Device::Cpu;
+        let mut rng = seeded(9);
+        let parts: Vec<Tensor> = (0..3)
+            .map(|_| normal(&mut rng, (7, 33), DType::F32, &dev).unwrap())
+            .collect();
+        let bits = |t: &Tensor| -> Vec<u32> {
+            let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+            v.into_iter().map(f32::to_bits).collect()
+        };
+        for weights in [vec![129.0 / 257.0, 128.0 / 257.0], vec![0.3, 0.5, 0.2]] {
+            let parts: Vec<(f64, &Tensor)> = weights.iter().copied().zip(&parts).collect();
+            let mut want: Option<Tensor> = None;
+            for (w, g) in &parts {
+                let g = g.affine(*w, 0.0).unwrap();
+                want = Some(match want {
+                    None => g,
+                    Some(s) => (s + g).unwrap(),
+                });
+            }
+            let got = fused_weighted_sum(&parts).unwrap().unwrap();
+            assert_eq!(bits(&got), bits(&want.unwrap()), "{weights:?}");
+        }
+        let g64 = parts[0].to_dtype(DType::F64).unwrap();
+        assert!(fused_weighted_sum(&[(0.5, &g64), (0.5, &g64)])
+            .unwrap()
+            .is_none());
+        let other = normal(&mut rng, (33, 7), DType::F32, &dev)
+            .unwrap()
+            .t()
+            .unwrap();
+        assert!(fused_weighted_sum(&[(0.5, &parts[0]), (0.5, &other)])
+            .unwrap()
+            .is_none());
     }
 
     /// The merged gradient of per-lane means is the whole batch's, and `lane_mean` its mean.
