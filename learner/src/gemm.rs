@@ -10,8 +10,10 @@
 //!
 //! Every kernel sums each element in the same order — fused multiply-adds from zero over a block
 //! of [`KC`] products, blocks added in turn, then the bias — so all three give the same bits, and a
-//! row comes out the same alone or inside a batch. Other dtypes, devices, ranks and outputs
-//! narrower than [`MIN_COLUMNS`] go to candle's matmul.
+//! row comes out the same alone or inside a batch. Outputs narrower than [`MIN_COLUMNS`] (network
+//! heads, input gradients) take a narrow kernel where candle's matmul sums them as one chain of
+//! fused multiply-adds (depths 3–512), in that order: the bits candle gave them, so moving them
+//! here changed no trained network. Other dtypes, devices, ranks and shapes go to candle's matmul.
 //!
 //! It is a candle [`CustomOp2`] (with a bias, [`CustomOp3`]) with a backward pass, so autograd
 //! through it is exact. Operands may be transposed or broadcast views: packing reads any strides.
@@ -22,8 +24,11 @@ use std::sync::OnceLock;
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Shape, Tensor};
 
-/// Narrower products go to candle's matmul (a 16- or 32-column panel would be mostly padding).
+/// Narrower products take the narrow kernel (a 16- or 32-column panel would be mostly padding)
+/// or candle's matmul.
 const MIN_COLUMNS: usize = 16;
+/// Depths of the narrow kernel's products (see [`takes_narrow`]).
+const NARROW_DEPTHS: std::ops::RangeInclusive<usize> = 3..=512;
 /// Depth of one packed block (keeps a packed B block of 256×n floats in L2). Part of the
 /// summation order, so the same for every kernel.
 const KC: usize = 256;
@@ -111,9 +116,26 @@ fn applies(kernel: Option<Kernel>, a: &Tensor, b: &Tensor) -> Option<Kernel> {
         && a.device().is_cpu()
         && b.device().is_cpu()
         && matches!((a.rank(), b.rank()), (2, 2) | (3, 3))
-        // one row (column sums) streams B's rows at any width
-        && (b.dims().last().is_some_and(|&n| n >= MIN_COLUMNS) || a.dims()[a.rank() - 2] == 1);
+        && {
+            let (m, k) = (a.dims()[a.rank() - 2], a.dims()[a.rank() - 1]);
+            let n = b.dims().last().copied().unwrap_or(0);
+            // one row (column sums) streams B's rows at any width
+            n >= MIN_COLUMNS || m == 1 || takes_narrow((m, k, n), a.stride(), b.stride())
+        };
     ok.then_some(k)
+}
+
+/// Whether a product narrower than [`MIN_COLUMNS`] takes the narrow kernel: the shapes and
+/// layouts at which candle's matmul (the `gemm` crate) sums each element as one chain of fused
+/// multiply-adds from zero (its depth block is at least 512 products on every CPU), so that the
+/// narrow kernel gives its bits (tested): a row-major B, and a row- or column-major A. A single
+/// column, and a column-major B (which candle multiplies in another order), go to candle.
+fn takes_narrow((m, k, n): (usize, usize, usize), a_stride: &[usize], b_stride: &[usize]) -> bool {
+    let last_two = |s: &[usize]| (s.len() >= 2).then(|| (s[s.len() - 2], s[s.len() - 1]));
+    let a_plain = matches!(last_two(a_stride), Some((rs, 1)) if rs == k)
+        || matches!(last_two(a_stride), Some((1, cs)) if cs == m);
+    let b_plain = last_two(b_stride) == Some((n, 1));
+    m >= 2 && (2..MIN_COLUMNS).contains(&n) && NARROW_DEPTHS.contains(&k) && a_plain && b_plain
 }
 
 /// `a · b` with candle's broadcasting-free matmul semantics (`[.., m, k] · [.., k, n]`, equal
@@ -274,6 +296,16 @@ impl MatMul {
     }
 }
 
+/// Whether the product `a · b` ran on the narrow kernel. Its backward is then candle's own
+/// (`grad · bᵀ` on candle's matmul, the bias gradient as candle's row sum): the products and
+/// sums candle's autograd computed when these products were candle's, so the gradients keep
+/// their bits too (the input gradient's depth is the narrow width, where candle's order is not
+/// the kernels'; `aᵀ · grad` goes through [`matmul`], which gives candle's bits where it applies).
+fn narrow_product(a: &Tensor, b: &Tensor) -> bool {
+    let m = a.dims()[a.rank() - 2];
+    b.dims().last().is_some_and(|&n| n < MIN_COLUMNS) && m > 1
+}
+
 /// Transposes the last two axes.
 fn last_two(t: &Tensor) -> candle_core::Result<Tensor> {
     t.transpose(t.rank() - 2, t.rank() - 1)
@@ -301,7 +333,11 @@ impl CustomOp2 for MatMul {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let ga = matmul(grad, &last_two(b)?)?;
+        let ga = if narrow_product(a, b) {
+            grad.matmul(&last_two(b)?)?
+        } else {
+            matmul(grad, &last_two(b)?)?
+        };
         let gb = matmul(&last_two(a)?, grad)?;
         Ok((Some(ga), Some(gb)))
     }
@@ -332,8 +368,15 @@ impl CustomOp3 for MatMul {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let gx = matmul(grad, &last_two(w)?)?;
         let gw = matmul(&last_two(x)?, grad)?;
+        if narrow_product(x, w) {
+            // What candle's autograd of `x.matmul(w)?.broadcast_add(bias)` computes.
+            let gx = grad.matmul(&last_two(w)?)?;
+            let rows_axis = grad.rank() - 2;
+            let gb = grad.sum_keepdim(rows_axis)?.reshape(bias.shape())?;
+            return Ok((Some(gx), Some(gw), Some(gb)));
+        }
+        let gx = matmul(grad, &last_two(w)?)?;
         let gb = column_sums_with(Some(self.0), grad)?.reshape(bias.shape())?;
         Ok((Some(gx), Some(gw), Some(gb)))
     }
@@ -393,6 +436,13 @@ unsafe fn gemm(
                 Kernel::Portable => thin_portable(n, k, a, b, c, &mut scratch.b),
             }
         }
+        add_bias(written(), n, bias);
+        return;
+    }
+    if n < MIN_COLUMNS {
+        // SAFETY: the kernel's CPU features were checked when it was chosen; `c` has room for
+        // m·n floats.
+        unsafe { narrow(kernel, (m, n, k), a, b, c, &mut scratch.b) };
         add_bias(written(), n, bias);
         return;
     }
@@ -523,6 +573,235 @@ macro_rules! thin_product {
 thin_product!(thin_avx512, "avx512f");
 thin_product!(thin_avx2, "avx2,fma");
 thin_product!(thin_portable);
+
+/// C = A·B for fewer than [`MIN_COLUMNS`] columns (network output layers, input gradients):
+/// B packed as k rows of W floats (8 or 16, zero-padded), a block of R rows of A at a time, each
+/// row's W sums in registers, one fused multiply-add chain from zero over all k products — the
+/// order of candle's matmul at these shapes ([`takes_narrow`]). R·W independent chains keep the
+/// FMA units from waiting on one.
+///
+/// # Safety
+/// `c` has room for m·n floats; A's elements (m, k) lie inside its data (asserted by [`gemm`]);
+/// the kernel's CPU features are present.
+unsafe fn narrow(
+    kernel: Kernel,
+    (m, n, k): (usize, usize, usize),
+    a: View,
+    b: View,
+    c: *mut f32,
+    packed: &mut Vec<f32>,
+) {
+    let width = if n <= 8 { 8 } else { 16 };
+    // The SIMD kernels load a row's n columns under a mask, so B's rows are read in place where
+    // they are contiguous; otherwise (a transposed weight) they are packed first.
+    let direct = b.cs == 1 && kernel != Kernel::Portable;
+    let rows = if direct {
+        // SAFETY: B's element (0, 0), inside its data (asserted by `gemm`).
+        BRows {
+            ptr: unsafe { b.data.as_ptr().add(b.offset) },
+            step: b.rs,
+        }
+    } else {
+        packed.clear();
+        packed.resize(k * width, 0.0);
+        for (p, row) in packed.chunks_exact_mut(width).enumerate() {
+            for (j, v) in row.iter_mut().enumerate().take(n) {
+                *v = b.at(p, j);
+            }
+        }
+        BRows {
+            ptr: packed.as_ptr(),
+            step: width,
+        }
+    };
+    // SAFETY (each call): the caller's contract; `rows` addresses k rows of n floats.
+    unsafe {
+        match (kernel, width) {
+            #[cfg(target_arch = "x86_64")]
+            (Kernel::Avx512, _) => narrow_x86::avx512(m, n, k, a, rows, c),
+            #[cfg(target_arch = "x86_64")]
+            (Kernel::Avx2Fma, 8) => narrow_x86::avx2_8(m, n, k, a, rows, c),
+            #[cfg(target_arch = "x86_64")]
+            (Kernel::Avx2Fma, _) => narrow_x86::avx2_16(m, n, k, a, rows, c),
+            (_, 8) => narrow_portable::<8>(m, n, k, a, packed, c),
+            _ => narrow_portable::<16>(m, n, k, a, packed, c),
+        }
+    }
+}
+
+/// B's rows for the narrow kernels: row p's n columns start at `ptr.add(p · step)`.
+#[derive(Clone, Copy)]
+struct BRows {
+    ptr: *const f32,
+    step: usize,
+}
+
+/// A's element (i, p), unchecked.
+///
+/// # Safety
+/// (i, p) lies inside A.
+#[inline(always)]
+unsafe fn a_at(a: &View, i: usize, p: usize) -> f32 {
+    // SAFETY: the caller's contract.
+    unsafe { *a.data.get_unchecked(a.offset + i * a.rs + p * a.cs) }
+}
+
+/// The reference: `f32::mul_add` chains, a row at a time.
+///
+/// # Safety
+/// As [`narrow`]'s; `packed` holds k rows of W floats.
+unsafe fn narrow_portable<const W: usize>(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: View,
+    packed: &[f32],
+    c: *mut f32,
+) {
+    for i in 0..m {
+        let mut acc = [0f32; W];
+        for p in 0..k {
+            // SAFETY: (i, p) is inside A.
+            let x = unsafe { a_at(&a, i, p) };
+            for (s, &v) in acc.iter_mut().zip(&packed[p * W..(p + 1) * W]) {
+                *s = x.mul_add(v, *s);
+            }
+        }
+        // SAFETY: row i of C.
+        unsafe { std::ptr::copy_nonoverlapping(acc.as_ptr(), c.add(i * n), n) };
+    }
+}
+
+/// The narrow kernel in AVX-512 and AVX2 registers: `fmadd(a, b, acc)` is `a.mul_add(b, acc)`,
+/// so every variant gives the reference's bits.
+#[cfg(target_arch = "x86_64")]
+mod narrow_x86 {
+    use super::{a_at, BRows, View};
+    use std::arch::x86_64::*;
+
+    /// R rows of one register of 16 columns each (n ≤ 16).
+    #[target_feature(enable = "avx512f")]
+    unsafe fn block512<const R: usize>(
+        i0: usize,
+        n: usize,
+        k: usize,
+        a: &View,
+        b_rows: BRows,
+        c: *mut f32,
+    ) {
+        let mut acc = [_mm512_setzero_ps(); R];
+        let mask = ((1u32 << n) - 1) as u16;
+        for p in 0..k {
+            // SAFETY: row p of B holds n floats; the masked lanes are not read.
+            let b = unsafe { _mm512_maskz_loadu_ps(mask, b_rows.ptr.add(p * b_rows.step)) };
+            for (r, sums) in acc.iter_mut().enumerate() {
+                // SAFETY: (i0 + r, p) is inside A (the caller's contract).
+                let x = _mm512_set1_ps(unsafe { a_at(a, i0 + r, p) });
+                *sums = _mm512_fmadd_ps(x, b, *sums);
+            }
+        }
+        for (r, sums) in acc.iter().enumerate() {
+            // SAFETY: the n floats of row i0 + r of C.
+            unsafe { _mm512_mask_storeu_ps(c.add((i0 + r) * n), mask, *sums) };
+        }
+    }
+
+    /// # Safety
+    /// As `super::narrow`'s, with AVX-512F; `b_rows` addresses k rows of n floats.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn avx512(m: usize, n: usize, k: usize, a: View, b_rows: BRows, c: *mut f32) {
+        let mut i = 0;
+        while i + 8 <= m {
+            // SAFETY: the caller's contract, rows i..i + 8.
+            unsafe { block512::<8>(i, n, k, &a, b_rows, c) };
+            i += 8;
+        }
+        while i < m {
+            // SAFETY: as above, row i.
+            unsafe { block512::<1>(i, n, k, &a, b_rows, c) };
+            i += 1;
+        }
+    }
+
+    /// R rows of L registers of 8 columns each (n ≤ 8·L).
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn block256<const R: usize, const L: usize>(
+        i0: usize,
+        n: usize,
+        k: usize,
+        a: &View,
+        b_rows: BRows,
+        c: *mut f32,
+    ) {
+        let mut acc = [[_mm256_setzero_ps(); L]; R];
+        // Lane j of register l is read where 8l + j < n.
+        let masks: [__m256i; L] = std::array::from_fn(|l| {
+            let lane = |j: i32| if 8 * l as i32 + j < n as i32 { -1 } else { 0 };
+            _mm256_setr_epi32(
+                lane(0),
+                lane(1),
+                lane(2),
+                lane(3),
+                lane(4),
+                lane(5),
+                lane(6),
+                lane(7),
+            )
+        });
+        for p in 0..k {
+            // SAFETY: row p of B holds n floats; the masked lanes are not read.
+            let b: [__m256; L] = std::array::from_fn(|l| unsafe {
+                _mm256_maskload_ps(b_rows.ptr.add(p * b_rows.step + 8 * l), masks[l])
+            });
+            for (r, sums) in acc.iter_mut().enumerate() {
+                // SAFETY: (i0 + r, p) is inside A (the caller's contract).
+                let x = _mm256_set1_ps(unsafe { a_at(a, i0 + r, p) });
+                for (s, b) in sums.iter_mut().zip(&b) {
+                    *s = _mm256_fmadd_ps(x, *b, *s);
+                }
+            }
+        }
+        for (r, sums) in acc.iter().enumerate() {
+            let mut row = [0f32; 16];
+            for (l, s) in sums.iter().enumerate() {
+                // SAFETY: 8 floats at row[8l..] (L ≤ 2).
+                unsafe { _mm256_storeu_ps(row.as_mut_ptr().add(8 * l), *s) };
+            }
+            // SAFETY: the n floats of row i0 + r of C.
+            unsafe { std::ptr::copy_nonoverlapping(row.as_ptr(), c.add((i0 + r) * n), n) };
+        }
+    }
+
+    macro_rules! avx2_variant {
+        ($name:ident, $lanes:literal, $rows:literal) => {
+            /// # Safety
+            /// As `super::narrow`'s, with AVX2 and FMA; `b_rows` addresses k rows of n floats.
+            #[target_feature(enable = "avx2,fma")]
+            pub(super) unsafe fn $name(
+                m: usize,
+                n: usize,
+                k: usize,
+                a: View,
+                b_rows: BRows,
+                c: *mut f32,
+            ) {
+                let mut i = 0;
+                while i + $rows <= m {
+                    // SAFETY: the caller's contract, rows i..i + R.
+                    unsafe { block256::<$rows, $lanes>(i, n, k, &a, b_rows, c) };
+                    i += $rows;
+                }
+                while i < m {
+                    // SAFETY: as above, row i.
+                    unsafe { block256::<1, $lanes>(i, n, k, &a, b_rows, c) };
+                    i += 1;
+                }
+            }
+        };
+    }
+    avx2_variant!(avx2_8, 1, 8);
+    avx2_variant!(avx2_16, 2, 4);
+}
 
 /// B's rows k0..k0+kc, columns j0..j0+nr as kc rows of nr_max floats, zero-padded past nr
 /// (panel p of the packing buffer).
@@ -834,6 +1113,112 @@ mod tests {
         for &kernel in &simd {
             let got = linear_with(Some(kernel), &x, &w, &bias).unwrap();
             assert_eq!(bits(&got), want, "{} ensemble", kernel.name());
+        }
+    }
+
+    /// Narrow products are candle's matmul bit for bit, for every kernel, at the depths and
+    /// widths they take (row-major and transposed A, ensembles, with a bias), and the shapes
+    /// outside them go to candle.
+    #[test]
+    fn narrow_products_are_candles_bit_for_bit() {
+        let kernels: Vec<Kernel> = [Kernel::Portable, Kernel::Avx2Fma, Kernel::Avx512]
+            .into_iter()
+            .filter(|k| k.supported())
+            .collect();
+        for (m, k) in [
+            (2, 3),
+            (7, 9),
+            (128, 12),
+            (129, 64),
+            (256, 128),
+            (64, 256),
+            (5, 300),
+            (3, 512),
+        ] {
+            for n in 2..MIN_COLUMNS {
+                let seed = (m * 10_000 + k * 100 + n) as u64;
+                let a = random(&[m, k], seed);
+                let at = random(&[k, m], seed + 1).t().unwrap();
+                let b = random(&[k, n], seed + 2);
+                let bias = random(&[n], seed + 3);
+                // A column-major B goes to candle, whose order is then another.
+                let bt = random(&[n, k], seed + 4).t().unwrap();
+                assert!(takes_narrow((m, k, n), a.stride(), b.stride()));
+                assert!(takes_narrow((m, k, n), at.stride(), b.stride()));
+                assert!(!takes_narrow((m, k, n), a.stride(), bt.stride()));
+                for &kernel in &kernels {
+                    let what = format!("{} at {m}×{k}·{k}×{n}", kernel.name());
+                    let ours = matmul_with(Some(kernel), &a, &bt).unwrap();
+                    assert_eq!(bits(&ours), bits(&a.matmul(&bt).unwrap()), "{what}, Bᵀ");
+                    for a in [&a, &at] {
+                        let ours = matmul_with(Some(kernel), a, &b).unwrap();
+                        assert_eq!(bits(&ours), bits(&a.matmul(&b).unwrap()), "{what}");
+                        let ours = linear_with(Some(kernel), a, &b, &bias).unwrap();
+                        let theirs = a.matmul(&b).unwrap().broadcast_add(&bias).unwrap();
+                        assert_eq!(bits(&ours), bits(&theirs), "{what} with a bias");
+                    }
+                }
+            }
+        }
+        let x = random(&[3, 40, 64], 31);
+        let w = random(&[3, 64, 11], 32);
+        for &kernel in &kernels {
+            let ours = matmul_with(Some(kernel), &x, &w).unwrap();
+            assert_eq!(
+                bits(&ours),
+                bits(&x.matmul(&w).unwrap()),
+                "{kernel:?} ensemble"
+            );
+        }
+        // The gradients through a narrow product are candle's autograd's, bit for bit.
+        for (x_dims, w_dims, b_dims) in [
+            (vec![128, 64], vec![64, 2], vec![2]),
+            (vec![300, 9], vec![9, 4], vec![4]),
+            (vec![2, 33, 64], vec![2, 64, 11], vec![2, 1, 11]),
+        ] {
+            let vars = [&x_dims, &w_dims, &b_dims]
+                .map(|d| Var::from_tensor(&random(d, d.iter().product::<usize>() as u64)).unwrap());
+            let [xv, wv, bv] = &vars;
+            let upstream = random(
+                &[&x_dims[..x_dims.len() - 1], &w_dims[w_dims.len() - 1..]].concat(),
+                5,
+            );
+            let grads = |y: Tensor| {
+                y.mul(&upstream)
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .backward()
+                    .unwrap()
+            };
+            let theirs = grads(
+                xv.matmul(wv)
+                    .unwrap()
+                    .broadcast_add(bv.as_tensor())
+                    .unwrap(),
+            );
+            let theirs_plain = grads(xv.matmul(wv).unwrap());
+            for &kernel in &kernels {
+                let ours = grads(linear_with(Some(kernel), xv, wv, bv).unwrap());
+                let ours_plain = grads(matmul_with(Some(kernel), xv, wv).unwrap());
+                for var in &vars {
+                    let what = format!("{kernel:?}, {x_dims:?}·{w_dims:?}, ∂/∂{:?}", var.dims());
+                    assert_eq!(
+                        bits(ours.get(var).unwrap()),
+                        bits(theirs.get(var).unwrap()),
+                        "{what}"
+                    );
+                    if let (Some(o), Some(t)) = (ours_plain.get(var), theirs_plain.get(var)) {
+                        assert_eq!(bits(o), bits(t), "{what} without a bias");
+                    }
+                }
+            }
+        }
+        for (m, k, n) in [(256, 64, 1), (256, 2, 4), (256, 513, 4), (1, 64, 2)] {
+            assert!(
+                !takes_narrow((m, k, n), &[k, 1], &[n, 1]),
+                "{m}×{k}·{k}×{n}"
+            );
         }
     }
 
