@@ -12,7 +12,7 @@
 //! against the composition on every shape class). Tensors that are tracked, not f32, not on the
 //! CPU, or of other layouts take the composition.
 
-use candle_core::{CpuStorage, DType, Storage, Tensor, D};
+use candle_core::{DType, Storage, Tensor, D};
 
 /// Errors as candle's, so callers add their context as to any tensor operation.
 type Result<T> = candle_core::Result<T>;
@@ -213,13 +213,8 @@ unsafe fn avx2_lanes_sum(row: &[f32]) -> f32 {
 
 /// The f32 elements of a contiguous CPU tensor's storage.
 fn data<'a>(storage: &'a Storage, layout: &candle_core::Layout) -> Result<&'a [f32]> {
-    let Storage::Cpu(CpuStorage::F32(v)) = storage else {
-        return Err(invalid("layer norm: an f32 CPU tensor expected"));
-    };
-    let (start, end) = layout
-        .contiguous_offsets()
-        .ok_or_else(|| invalid("layer norm: a contiguous operand expected"))?;
-    Ok(&v[start..end])
+    crate::optim::cpu_f32(storage, layout)
+        .ok_or_else(|| invalid("layer norm: a contiguous f32 CPU operand expected"))
 }
 
 fn tensor(v: Vec<f32>, like: &Tensor, dims: &[usize]) -> Result<Tensor> {
